@@ -6,8 +6,10 @@
 Stalks that lean and cross have boxes that overlap: a final NMS at IoU t removes one of any two
 boxes overlapping by more than t, however good the detector. The first table runs the *true*
 boxes through NMS (larger visible area first) and prints the recall that survives: the ceiling
-for any box detector at that threshold. The second runs the detector at each NMS threshold and
-internal image size and prints P/R/F1 at IoU 0.5, so the gap to the ceiling is visible.
+for any box detector at that threshold; beside it the same for band NMS (phenocli.models.lean),
+with each true box's lean read from its true mask. The second runs the detector at each
+threshold (box NMS for a one-class detector, band NMS for a lean-class one) and internal image
+size and prints P/R/F1 at IoU 0.5, so the gap to the ceiling is visible.
 """
 
 from __future__ import annotations
@@ -22,14 +24,17 @@ import numpy as np
 import torch
 import torchvision
 
+from phenocli.detections import rasterize_polygons
 from phenocli.metrics import box_iou, match_boxes, precision_recall_f1
+from phenocli.models.detector import LeanRoIHeads
+from phenocli.models.lean import band_nms, lean_of_mask
 from phenocli.models.detector import detect
 from phenocli.models.weights import sha256_file
 from phenocli.stages.detect import load_model, weights_path
 
 
-def truth_frames(scene: Path) -> list[tuple[Path, np.ndarray, np.ndarray]]:
-    """(image path, true boxes x1 y1 x2 y2 px, visible areas px) per frame of a synth scene."""
+def truth_frames(scene: Path) -> list[tuple[Path, np.ndarray, np.ndarray, np.ndarray]]:
+    """(image path, true boxes x1 y1 x2 y2 px, visible areas px, leans) per frame of a synth scene."""
     coco = json.loads((scene / "truth" / "coco.json").read_text())
     by_image: dict[int, list[dict]] = {}
     for a in coco["annotations"]:
@@ -39,19 +44,27 @@ def truth_frames(scene: Path) -> list[tuple[Path, np.ndarray, np.ndarray]]:
         anns = by_image.get(im["id"], [])
         boxes = np.array([[a["bbox"][0], a["bbox"][1], a["bbox"][0] + a["bbox"][2], a["bbox"][1] + a["bbox"][3]]
                           for a in anns], np.float64).reshape(-1, 4)
-        out.append((scene / im["file_name"], boxes, np.array([a["area"] for a in anns], np.float64)))
+        leans = np.array([lean_of_mask(rasterize_polygons(a["segmentation"], im["height"], im["width"]))
+                          for a in anns], np.int64)
+        out.append((scene / im["file_name"], boxes, np.array([a["area"] for a in anns], np.float64), leans))
     return out
 
 
 def nms_ceiling(frames, threshold: float) -> float:
     """Fraction of true boxes that survive NMS at ``threshold`` when the true boxes are the input."""
     kept = total = 0
-    for _, boxes, areas in frames:
+    for _, boxes, areas, _ in frames:
         if len(boxes):
             kept += len(torchvision.ops.nms(torch.from_numpy(boxes).float(), torch.from_numpy(areas).float(),
                                             threshold))
         total += len(boxes)
     return kept / max(total, 1)
+
+
+def band_ceiling(frames, threshold: float, fraction: float) -> float:
+    """Fraction of true boxes that survive band NMS at ``threshold`` (true leans, larger area first)."""
+    kept = sum(len(band_nms(b, a, lean, threshold, fraction)) for _, b, a, lean in frames)
+    return kept / max(sum(len(b) for _, b, _, _ in frames), 1)
 
 
 def main() -> int:
@@ -60,38 +73,51 @@ def main() -> int:
     ap.add_argument("--detector", default="")
     ap.add_argument("--nms", type=float, nargs="*", default=[0.2, 0.3, 0.5])
     ap.add_argument("--sizes", type=int, nargs="*", default=[480, 640])
+    ap.add_argument("--fraction", type=float, default=None,
+                    help="band width / box width for band NMS (default: a lean detector's own, else 0.3)")
     args = ap.parse_args()
     torch.set_num_threads(2)
 
     frames = [f for s in args.scenes for f in truth_frames(s)]
-    n_true = sum(len(b) for _, b, _ in frames)
+    model, _ = load_model(args.detector, "detector", threads=2)
+    lean = isinstance(model.roi_heads, LeanRoIHeads)
+    if args.fraction is None:
+        args.fraction = model.roi_heads.band_fraction if lean else 0.3
+    n_true = sum(len(f[1]) for f in frames)
     others = []
-    for _, boxes, _ in frames:
+    for _, boxes, _, _ in frames:
         iou = box_iou(boxes, boxes)
         np.fill_diagonal(iou, 0.0)
         others += list(iou.max(axis=1)) if len(boxes) > 1 else [0.0] * len(boxes)
     others = np.asarray(others)
     print(f"{len(frames)} frames, {n_true} true stalk boxes; with another true box overlapping at "
           f"IoU > 0.2: {np.mean(others > 0.2):.1%}, > 0.5: {np.mean(others > 0.5):.1%}")
-    print("\nceiling: recall of the true boxes themselves after NMS")
+    leans = np.concatenate([f[3] for f in frames])
+    print(f"true leans: upright {np.mean(leans == 0):.1%}, down-right {np.mean(leans == 1):.1%}, "
+          f"down-left {np.mean(leans == -1):.1%}")
+    print(f"\nceiling: recall of the true boxes themselves after box NMS / band NMS (band fraction {args.fraction})")
     for t in sorted(set(args.nms) | {0.2, 0.3, 0.4, 0.5, 0.6}):
-        print(f"  NMS {t:.1f}: {nms_ceiling(frames, t):.3f}")
+        print(f"  IoU {t:.1f}: box {nms_ceiling(frames, t):.3f}   band {band_ceiling(frames, t, args.fraction):.3f}")
 
-    model, _ = load_model(args.detector, "detector", threads=2)
     path = weights_path(args.detector, "detector")
     print(f"\ndetector {path} (sha256 {sha256_file(path)[:12]}), P/R/F1 at IoU 0.5, score >= 0.5")
-    images = [cv2.imread(str(p), cv2.IMREAD_COLOR) for p, _, _ in frames]
+    print(f"final NMS: {'band NMS (lean classes), band fraction ' + str(args.fraction) if lean else 'box NMS'}")
+    images = [cv2.imread(str(p), cv2.IMREAD_COLOR) for p, _, _, _ in frames]
     for size in args.sizes:
         model.transform.min_size, model.transform.max_size = (size,), int(round(size * 4 / 3))
         for t in args.nms:
-            model.roi_heads.nms_thresh = t
+            if lean:
+                model.roi_heads.band_thresh, model.roi_heads.band_fraction = t, args.fraction
+            else:
+                model.roi_heads.nms_thresh = t
             tp = fp = fn = 0
-            for img, (_, boxes, _) in zip(images, frames):
+            for img, (_, boxes, _, _) in zip(images, frames):
                 d = np.asarray(detect(model, img), np.float64).reshape(-1, 5)
                 hit, _ = match_boxes(d[:, :4], d[:, 4], boxes)
                 tp, fp, fn = tp + int(hit.sum()), fp + int((~hit).sum()), fn + len(boxes) - int(hit.sum())
             p, r, f1 = precision_recall_f1(tp, fp, fn)
-            print(f"  size {size}  NMS {t:.1f}:  P {p:.3f}  R {r:.3f}  F1 {f1:.3f}   (ceiling R {nms_ceiling(frames, t):.3f})")
+            cap = band_ceiling(frames, t, args.fraction) if lean else nms_ceiling(frames, t)
+            print(f"  size {size}  NMS {t:.1f}:  P {p:.3f}  R {r:.3f}  F1 {f1:.3f}   (ceiling R {cap:.3f})")
     return 0
 
 

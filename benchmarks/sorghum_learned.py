@@ -2,6 +2,7 @@
 
     .venv/bin/python benchmarks/sorghum_learned.py [--scenes DIR ...] [--seeds 2001 2002 2003] [--frames 8]
                                                    [--detector weights/detector.pt] [--segmenter weights/segmenter.pt]
+                                                   [--set STAGE.KEY=VALUE ...]
 
 Without --scenes, renders one row per seed (8 frames each, 1280×960, JPEG) into a temporary folder.
 Runs `phenocli width` with no detections file (Faster R-CNN boxes → FCN masks → widths → counts)
@@ -21,6 +22,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 import torch
+import yaml
 
 from phenocli.calibration import load_calibration
 from phenocli.evaluate import evaluate_run
@@ -42,6 +44,8 @@ def main() -> int:
     ap.add_argument("--detector", default="")
     ap.add_argument("--segmenter", default="")
     ap.add_argument("--timing-frames", type=int, default=3)
+    ap.add_argument("--set", action="append", default=[], metavar="STAGE.KEY=VALUE",
+                    help="override a pipeline setting, e.g. segment.lean_corridor=false (JSON/YAML value)")
     args = ap.parse_args()
     torch.set_num_threads(1)
 
@@ -55,6 +59,10 @@ def main() -> int:
 
     overrides = [("detect", "weights", args.detector), ("segment", "weights", args.segmenter),
                  ("segment", "keep_existing", False)]
+    for item in args.set:
+        key, _, value = item.partition("=")
+        stage, _, name = key.partition(".")
+        overrides.append((stage, name, yaml.safe_load(value)))
     rows, n_frames, t_total = [], 0, 0.0
     for scene in scenes:
         out = work / f"out-{scene.name}"

@@ -32,6 +32,7 @@ class Detection:
     polygons: list[list[float]] | None = None
     rle: dict | None = None
     source: Path | None = None  # the detections file, for error messages
+    lean: int | None = None     # which way the stalk leans in its box (phenocli.models.lean): 0, +1, -1; None unknown
 
     @property
     def has_mask(self) -> bool:
@@ -189,8 +190,22 @@ def _load_coco(path: Path, known: set[str]) -> dict[str, list[Detection]]:
         elif isinstance(seg, dict):
             _check_rle(seg, path, ann_id)
             rle = seg
-        out[id_to_name[ann["image_id"]]].append(Detection(det_id, x, y, x + w, y + h, score, polys, rle, path))
+        lean = _lean(ann.get("lean"), path, ann_id)
+        out[id_to_name[ann["image_id"]]].append(Detection(det_id, x, y, x + w, y + h, score, polys, rle, path, lean))
     return out
+
+
+def _lean(value, path: Path, ann_id) -> int | None:
+    """An optional ``lean`` (0 upright, 1 down-right, -1 down-left); anything else is an error."""
+    if value is None or value == "":
+        return None
+    try:
+        lean = int(float(value))
+    except (TypeError, ValueError):
+        lean = None
+    if lean not in (-1, 0, 1) or float(value) != lean:
+        raise PhenoError(path, f"annotation {ann_id}: lean must be -1, 0 or 1, got {value!r}")
+    return lean
 
 
 def _load_csv(path: Path, known: set[str]) -> dict[str, list[Detection]]:
@@ -212,7 +227,8 @@ def _load_csv(path: Path, known: set[str]) -> dict[str, list[Detection]]:
         if x2 <= x1 or y2 <= y1:
             raise PhenoError(path, f"annotation {line}: needs x2 > x1 and y2 > y1")
         score = _number(row["score"], "score", path, line) if row.get("score", "") != "" else 1.0
-        out.setdefault(name, []).append(Detection(k, x1, y1, x2, y2, score, source=path))
+        lean = _lean(row.get("lean"), path, line)
+        out.setdefault(name, []).append(Detection(k, x1, y1, x2, y2, score, source=path, lean=lean))
     return out
 
 
@@ -230,6 +246,8 @@ def to_annotation(det: Detection, image_id: int, ann_id: int) -> dict:
     """A COCO annotation for ``det``: bbox [x, y, w, h], score, and its mask when it has one."""
     ann = {"id": ann_id, "image_id": image_id, "category_id": 1,
            "bbox": [det.x1, det.y1, det.x2 - det.x1, det.y2 - det.y1], "score": det.score, "iscrowd": 0}
+    if det.lean is not None:
+        ann["lean"] = int(det.lean)
     if det.rle is not None:
         ann["segmentation"] = det.rle
         ann["area"] = int(sum(det.rle["counts"][1::2])) if isinstance(det.rle["counts"], list) else None
@@ -252,7 +270,8 @@ def read_frame_detections(path: Path) -> list[Detection]:
         x, y, w, h = a["bbox"]
         seg = a.get("segmentation")
         out.append(Detection(a["id"], x, y, x + w, y + h, a.get("score", 1.0),
-                             seg if isinstance(seg, list) else None, seg if isinstance(seg, dict) else None, Path(path)))
+                             seg if isinstance(seg, list) else None, seg if isinstance(seg, dict) else None, Path(path),
+                             a.get("lean")))
     return out
 
 

@@ -45,6 +45,22 @@ def test_off_axis_stalk_tangent_beats_paper():
     assert paper["width_mm"] == pytest.approx(row["width_mm_paper"])
 
 
+def test_two_boxes_on_one_stalk_give_one_width():
+    import copy
+    disp, mask, det = scene(diameter_m=0.02)
+    hidden = copy.deepcopy(det)            # a lower-scoring box over the same pixels (a stalk hidden behind)
+    hidden.det_id, hidden.score, hidden.x2 = 2, 0.6, det.x2 + 15
+    rows, _ = measure_frame([with_mask(hidden, mask), with_mask(det, mask)], disp, CAM, {})
+    assert [r["status"] for r in rows] == ["shared_axis", "ok"]
+    assert math.isnan(rows[0]["width_mm"]) and rows[1]["width_mm"] == pytest.approx(20.0, abs=0.5)
+    assert rows[0]["depth_m"] == pytest.approx(rows[1]["depth_m"])        # still located, for counting
+    # a second stalk elsewhere in the frame keeps its own width
+    disp2, mask2, det2 = scene(diameter_m=0.02, x0=0.2)
+    both = np.where(mask2, disp2, disp)
+    rows, _ = measure_frame([with_mask(det, mask), with_mask(det2, mask2)], both, CAM, {})
+    assert [r["status"] for r in rows] == ["ok", "ok"]
+
+
 def test_hidden_at_height_and_no_ground_and_no_disparity():
     disp, mask, det = scene()
     hidden = mask.copy()

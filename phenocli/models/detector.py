@@ -17,10 +17,13 @@ from torch import nn
 from torchvision.models.detection import FasterRCNN
 from torchvision.models.detection.anchor_utils import AnchorGenerator
 from torchvision.models.detection.faster_rcnn import FastRCNNPredictor, TwoMLPHead
+from torchvision.models.detection.roi_heads import RoIHeads
+from torchvision.ops import boxes as box_ops
 from torchvision.ops import FeaturePyramidNetwork, MultiScaleRoIAlign
 from torchvision.ops.feature_pyramid_network import LastLevelMaxPool
 
 from .backbone import FEATURE_CHANNELS, build_backbone
+from .lean import LEAN_OF_LABEL, band_nms
 
 DETECTOR_DEFAULTS: dict = {
     "min_size": 480,                    # shorter image side is resized to this (1280x960 -> 640x480) for speed; boxes come back in original pixels
@@ -42,6 +45,9 @@ DETECTOR_DEFAULTS: dict = {
     "image_std": [128 / 255] * 3,
     "frozen_bn": True,                  # backbone batch-norm keeps ImageNet statistics (batches of 1-2 images are too small)
     "frozen_blocks": 3,                 # stem and first 3 blocks (stride <= 4) not trained, like torchvision's trainable_layers=3
+    "lean_classes": False,              # classes upright / down-right / down-left instead of one stalk class (models/lean.py)
+    "band_nms_thresh": 0.3,             # lean_classes: final NMS on the IoU of the stalk bands the boxes imply
+    "band_fraction": 0.3,               # lean_classes: a leaning band's width as a fraction of its box's width
 }
 
 
@@ -87,11 +93,52 @@ def transform_and_rpn_kwargs(c: dict, anchors: AnchorGenerator) -> dict:
     )
 
 
-def build_detector(config: dict | None = None, pretrained_backbone: bool = True) -> FasterRCNN:
-    """Faster R-CNN for stalks (classes: 0 background, 1 stalk) from DETECTOR_DEFAULTS updated by ``config``.
+class LeanRoIHeads(RoIHeads):
+    """torchvision's box heads with the final step of a lean-class detector (``lean_classes``).
 
-    ``pretrained_backbone`` loads the ImageNet weights into the backbone (for training); a model
-    whose weights come from a phenocli weights file is built without.
+    A box's stalk score is 1 − P(background), whatever its lean, so a stalk whose lean the head is
+    unsure of (P split between upright and down-right) still scores as a stalk; its lean and box
+    are those of its most likely lean class. Boxes of one lean that nearly coincide (box IoU above
+    ``nms_thresh``) are merged first, then duplicates are suppressed on band IoU
+    (:func:`phenocli.models.lean.band_nms`). Output labels are the lean classes 1..3.
+    """
+
+    band_thresh: float = 0.3
+    band_fraction: float = 0.3
+
+    def postprocess_detections(self, class_logits, box_regression, proposals, image_shapes):
+        boxes_per_image = [p.shape[0] for p in proposals]
+        pred_boxes = self.box_coder.decode(box_regression, proposals)
+        pred_scores = torch.softmax(class_logits, -1)
+        all_boxes, all_scores, all_labels = [], [], []
+        for boxes, scores, shape in zip(pred_boxes.split(boxes_per_image, 0),
+                                        pred_scores.split(boxes_per_image, 0), image_shapes):
+            boxes = box_ops.clip_boxes_to_image(boxes, shape)
+            stalk = 1.0 - scores[:, 0]
+            labels = scores[:, 1:].argmax(dim=1) + 1
+            boxes = boxes[torch.arange(len(boxes), device=boxes.device), labels]
+            keep = torch.where(stalk > self.score_thresh)[0]
+            boxes, stalk, labels = boxes[keep], stalk[keep], labels[keep]
+            keep = box_ops.remove_small_boxes(boxes, min_size=1e-2)
+            boxes, stalk, labels = boxes[keep], stalk[keep], labels[keep]
+            keep = box_ops.batched_nms(boxes, stalk, labels, self.nms_thresh)
+            boxes, stalk, labels = boxes[keep], stalk[keep], labels[keep]
+            leans = np.array([LEAN_OF_LABEL[int(v)] for v in labels.tolist()], np.int64)
+            keep = band_nms(boxes.detach().cpu().numpy(), stalk.detach().cpu().numpy(), leans,
+                            self.band_thresh, self.band_fraction)[: self.detections_per_img]
+            keep = torch.as_tensor(keep, dtype=torch.int64, device=boxes.device)
+            all_boxes.append(boxes[keep])
+            all_scores.append(stalk[keep])
+            all_labels.append(labels[keep])
+        return all_boxes, all_scores, all_labels
+
+
+def build_detector(config: dict | None = None, pretrained_backbone: bool = True) -> FasterRCNN:
+    """Faster R-CNN for stalks from DETECTOR_DEFAULTS updated by ``config``.
+
+    Classes: 0 background, 1 stalk; with ``lean_classes`` 1 upright, 2 down-right, 3 down-left
+    (see :class:`LeanRoIHeads`). ``pretrained_backbone`` loads the ImageNet weights into the
+    backbone (for training); a model whose weights come from a phenocli weights file is built without.
     """
     c = resolve_config(DETECTOR_DEFAULTS, config, "detector")
     body = build_backbone(pretrained=pretrained_backbone, frozen_bn=bool(c["frozen_bn"]),
@@ -105,18 +152,25 @@ def build_detector(config: dict | None = None, pretrained_backbone: bool = True)
     anchors = AnchorGenerator(sizes=sizes, aspect_ratios=ratios)
     res = int(c["roi_output_size"])
     rep = int(c["representation_size"])
-    return FasterRCNN(
+    lean = bool(c["lean_classes"])
+    model = FasterRCNN(
         backbone,
         num_classes=None,
         **transform_and_rpn_kwargs(c, anchors),
         rpn_nms_thresh=float(c["rpn_nms_thresh"]),
         box_roi_pool=MultiScaleRoIAlign(featmap_names=["0", "1", "2"], output_size=res, sampling_ratio=2),
         box_head=TwoMLPHead(backbone.out_channels * res * res, rep),
-        box_predictor=FastRCNNPredictor(rep, 2),
+        box_predictor=FastRCNNPredictor(rep, 4 if lean else 2),
         box_nms_thresh=float(c["box_nms_thresh"]),
         box_score_thresh=float(c["box_score_thresh"]),
         box_detections_per_img=int(c["box_detections_per_img"]),
     )
+    if lean:
+        # same heads, same parameters; only the final step differs, so the class is swapped in place
+        model.roi_heads.__class__ = LeanRoIHeads
+        model.roi_heads.band_thresh = float(c["band_nms_thresh"])
+        model.roi_heads.band_fraction = float(c["band_fraction"])
+    return model
 
 
 def _device(model: nn.Module) -> torch.device:
@@ -161,13 +215,15 @@ def unrotate_boxes(boxes: np.ndarray, height: int) -> np.ndarray:
     return out
 
 
-def detect(model: nn.Module, image_bgr_uint8: np.ndarray, rotate90: bool = False
-           ) -> list[tuple[float, float, float, float, float]]:
-    """Stalk boxes ``(x1, y1, x2, y2, score)`` in the image's pixels, best first.
+def detect(model: nn.Module, image_bgr_uint8: np.ndarray, rotate90: bool = False, with_lean: bool = False
+           ) -> list[tuple]:
+    """Stalk boxes ``(x1, y1, x2, y2, score)`` in the image's pixels, best first; with ``with_lean``
+    ``(x1, y1, x2, y2, score, lean)``, lean as in :mod:`phenocli.models.lean` (0 upright, +1
+    down-right, −1 down-left; always 0 for a detector without lean classes).
 
     Runs in eval mode under torch.no_grad on the model's device. With ``rotate90`` the image is
     turned 90° clockwise before detection (the paper's option, for detectors trained that way) and
-    the boxes mapped back to the image as given.
+    the boxes mapped back to the image as given (a turn swaps the diagonals, so leans flip sign).
     """
     img = np.asarray(image_bgr_uint8)
     height = img.shape[0]
@@ -178,8 +234,14 @@ def detect(model: nn.Module, image_bgr_uint8: np.ndarray, rotate90: bool = False
         out = model([to_tensor(img, _device(model))])[0]
     boxes = out["boxes"].detach().to("cpu", torch.float64).numpy().reshape(-1, 4)
     scores = out["scores"].detach().to("cpu", torch.float64).numpy().reshape(-1, 1)
-    rows = np.concatenate([boxes, scores], axis=1)
+    labels = out["labels"].detach().to("cpu").numpy().reshape(-1)
+    lean_heads = isinstance(getattr(model, "roi_heads", None), LeanRoIHeads)
+    leans = np.array([LEAN_OF_LABEL[int(v)] if lean_heads else 0 for v in labels], np.float64).reshape(-1, 1)
+    rows = np.concatenate([boxes, scores, leans], axis=1)
     if rotate90:
         rows = unrotate_boxes(rows, height)
+        rows[:, 5] = -rows[:, 5]
     rows = rows[np.argsort(-rows[:, 4], kind="stable")]
-    return [tuple(float(v) for v in r) for r in rows]
+    if not with_lean:
+        return [tuple(float(v) for v in r[:5]) for r in rows]
+    return [tuple(float(v) for v in r[:5]) + (int(r[5]),) for r in rows]

@@ -55,6 +55,7 @@ def load_model(param: str, kind: str, threads: int = 1):
 def detect_frame(model, image_bgr: np.ndarray, params: dict) -> list[Detection]:
     """Boxes (pixel edges, x2/y2 exclusive) with scores, best first, for one image."""
     from ..models.detector import detect
-    boxes = detect(model, image_bgr, rotate90=bool(params.get("rotate90", False)))
+    boxes = detect(model, image_bgr, rotate90=bool(params.get("rotate90", False)), with_lean=True)
     keep = [b for b in boxes if b[4] >= params.get("min_score", 0.0)]
-    return [Detection(k, float(x1), float(y1), float(x2), float(y2), float(s)) for k, (x1, y1, x2, y2, s) in enumerate(keep)]
+    return [Detection(k, float(x1), float(y1), float(x2), float(y2), float(s), lean=int(lean))
+            for k, (x1, y1, x2, y2, s, lean) in enumerate(keep)]

@@ -15,6 +15,7 @@ DEFAULTS = {
     "threshold": 0.5,           # stalk probability above which a pixel is stalk
     "pad_px": 4,                # context added around each box before segmenting (pixels)
     "keep_existing": True,      # detections that already carry a mask keep it
+    "lean_corridor": True,      # a box with a lean keeps only the mask inside its corridor (models/lean.py)
     "threads": 1,               # CPU threads for the network
 }
 
@@ -25,6 +26,8 @@ def validate_params(p: dict) -> list[str]:
         errs.append("threshold must be between 0 and 1")
     if not isinstance(p.get("pad_px"), int) or p.get("pad_px") < 0:
         errs.append("pad_px must be a whole number >= 0")
+    if not isinstance(p.get("lean_corridor", True), bool):
+        errs.append("lean_corridor must be true or false")
     if not isinstance(p.get("threads"), int) or p.get("threads") < 1:
         errs.append("threads must be a whole number >= 1")
     return errs
@@ -50,5 +53,9 @@ def segment_frame(model, image_bgr: np.ndarray, detections: list[Detection], par
             inside = np.zeros((h, w), bool)
             inside[by1:by2, bx1:bx2] = True
             mask &= inside
+            if det.lean and params.get("lean_corridor", True):
+                # a leaning stalk's box also holds the far corners of its neighbours' boxes
+                from ..models.lean import corridor_mask
+                mask &= corridor_mask((det.x1, det.y1, det.x2, det.y2), int(det.lean), h, w)
         det.rle, det.polygons = encode_rle(mask), None
     return detections

@@ -43,6 +43,8 @@ STATUSES = {
                           "is narrower than the stalk just above and below, or the right camera does not see it",
     "not_visible_at_height": "the stalk is hidden or out of the image at the set height",
     "no_valid_axis": "no ellipse minor axis within the angle limit",
+    "shared_axis": "the width axis is the one a higher-scoring detection measured: the pixels at the set height "
+                   "are one stalk's, and this box's stalk is hidden there",
     "not_measured": "width measurement switched off (measure_width: false)",
 }
 
@@ -317,4 +319,38 @@ def measure_frame(detections: list[Detection], disparity: np.ndarray, cam, param
         r = measure_stalk(det, m, disparity, cam, plane, p, labels, k + 1)
         r["stalk_id"] = k
         rows.append(r)
+    drop_shared_axes(rows)
     return rows, plane
+
+
+AXIS_FIELDS = ("width_px", "width_mm", "width_mm_paper", "height_cm", "axis_angle_deg",
+               "axis_x1", "axis_y1", "axis_x2", "axis_y2")
+
+
+def _axes_coincide(a: dict, b: dict) -> bool:
+    """Whether two rows' axes cover the same stretch of image: they overlap along x by at least half
+    the shorter one and lie within half the longer one's length of each other in y (px)."""
+    ax = sorted((a["axis_x1"], a["axis_x2"]))
+    bx = sorted((b["axis_x1"], b["axis_x2"]))
+    overlap = min(ax[1], bx[1]) - max(ax[0], bx[0])
+    la, lb = ax[1] - ax[0], bx[1] - bx[0]
+    dy = abs(0.5 * (a["axis_y1"] + a["axis_y2"]) - 0.5 * (b["axis_y1"] + b["axis_y2"]))
+    return overlap >= 0.5 * min(la, lb) and dy <= max(3.0, 0.5 * max(la, lb))
+
+
+def drop_shared_axes(rows: list[dict]) -> None:
+    """Where two detections measured the same pixels, keep the width of the better-scoring one.
+
+    Boxes of a stalk hidden behind a nearer one at the set height (or a second box on one stalk)
+    contain the nearer stalk's pixels there; both would report that stalk's width. The lower
+    scoring row keeps its depth and position (it may still be a stalk to count) but gets status
+    ``shared_axis`` and no width. Changes ``rows`` in place.
+    """
+    measured = [r for r in rows if r["status"] in ("ok", "no_ground")]
+    measured.sort(key=lambda r: -r["score"])
+    kept: list[dict] = []
+    for r in measured:
+        if any(_axes_coincide(r, k) for k in kept):
+            r.update({f: math.nan for f in AXIS_FIELDS}, status="shared_axis")
+        else:
+            kept.append(r)

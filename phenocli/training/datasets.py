@@ -653,14 +653,17 @@ def epoch_rng(seed: int, epoch: int, index: int) -> np.random.Generator:
 
 
 class DetectionDataset:
-    """Records (or samples) as (image float 3×H×W on 0..1, {'boxes' N×4, 'labels' N (1 = stalk)})
-    for a torchvision detector, augmented with ``augment(sample, rng)`` when given. Call
-    :meth:`set_epoch` before each epoch so every epoch draws new, reproducible augmentations."""
+    """Records (or samples) as (image float 3×H×W on 0..1, {'boxes' N×4, 'labels' N}) for a
+    torchvision detector, augmented with ``augment(sample, rng)`` when given. Labels are 1 (stalk),
+    or with ``lean`` the lean classes of :mod:`phenocli.models.lean` read from each instance's
+    mask *after* augmentation (a mirror swaps the diagonals); an instance without a mask is upright.
+    Call :meth:`set_epoch` before each epoch so every epoch draws new, reproducible augmentations."""
 
-    def __init__(self, items: list, augment=None, seed: int = 0):
+    def __init__(self, items: list, augment=None, seed: int = 0, lean: bool = False):
         self.items = list(items)
         self.augment = augment
         self.seed = seed
+        self.lean = bool(lean)
         self.epoch = 0
 
     def set_epoch(self, epoch: int) -> None:
@@ -671,10 +674,25 @@ class DetectionDataset:
 
     def sample(self, i: int) -> dict:
         it = self.items[i]
-        s = it.load(masks=False) if hasattr(it, "load") else dict(it, masks=None)
+        if hasattr(it, "load"):
+            s = it.load(masks=self.lean)
+        else:
+            s = dict(it) if self.lean else dict(it, masks=None)
         if self.augment is not None:
             s = self.augment(s, epoch_rng(self.seed, self.epoch, i))
         return s
+
+    def labels(self, s: dict) -> np.ndarray:
+        """The class of each instance of sample ``s`` (int64 N)."""
+        n = len(s["boxes"])
+        if not self.lean:
+            return np.ones(n, np.int64)
+        from ..models.lean import LABEL_OF_LEAN, UPRIGHT, lean_of_mask
+        masks, has = s.get("masks"), s.get("has_mask")
+        if masks is None:
+            return np.full(n, LABEL_OF_LEAN[UPRIGHT], np.int64)
+        has = np.ones(n, bool) if has is None else np.asarray(has, bool)
+        return np.array([LABEL_OF_LEAN[lean_of_mask(masks[k]) if has[k] else UPRIGHT] for k in range(n)], np.int64)
 
     def __getitem__(self, i: int):
         import torch
@@ -682,7 +700,7 @@ class DetectionDataset:
         s = self.sample(i)
         image = torch.from_numpy(np.ascontiguousarray(s["image"])).permute(2, 0, 1).float().div_(255.0)
         boxes = torch.as_tensor(np.asarray(s["boxes"], np.float32).reshape(-1, 4))
-        return image, {"boxes": boxes, "labels": torch.ones(len(boxes), dtype=torch.int64)}
+        return image, {"boxes": boxes, "labels": torch.from_numpy(self.labels(s))}
 
 
 def detection_collate(batch):

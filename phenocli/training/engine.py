@@ -140,11 +140,12 @@ def _as_sample(s):
 
 
 @torch.inference_mode()
-def predict_boxes(model, image: np.ndarray, device, label: int = 1) -> tuple[np.ndarray, np.ndarray]:
-    """The detector's boxes (N×4) and scores (N) of class ``label`` on one uint8 RGB image."""
+def predict_boxes(model, image: np.ndarray, device) -> tuple[np.ndarray, np.ndarray]:
+    """The detector's boxes (N×4) and scores (N) on one uint8 RGB image: every class but background
+    is a stalk (a lean-class detector has three)."""
     model.eval()
     out = model([image_tensor(image).to(device)])[0]
-    keep = out["labels"] == label if "labels" in out else slice(None)
+    keep = out["labels"] >= 1 if "labels" in out else slice(None)
     return out["boxes"][keep].float().cpu().numpy(), out["scores"][keep].float().cpu().numpy()
 
 

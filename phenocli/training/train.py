@@ -198,9 +198,18 @@ class MultiScale:
 # ----------------------------------------------------------------------------------------------
 # the shared loop
 
+def _read_init(path, kind: str) -> tuple[dict, dict, str]:
+    """(config, state dict, sha256) of a phenocli weights file of ``kind`` to start training from."""
+    from ..models.weights import read_weights, sha256_file
+    obj = read_weights(path)
+    if obj["kind"] != kind:
+        raise PhenoError(path, f"--init needs {kind} weights, this file holds {obj['kind']} weights")
+    return obj["config"], obj["state_dict"], sha256_file(path)
+
+
 def _train(kind: str, data, out, *, epochs, batch_size, lr, device, resume, val_fraction, seed, config, image_size,
            progress, label, colour, tolerance, min_area, optimizer, weight_decay, workers, augment, amp, pretrained,
-           pad, max_width, score_threshold, log) -> dict:
+           pad, max_width, score_threshold, log, init=None) -> dict:
     t_start = time.time()
     out = Path(out)
     ckpt_path = Path(str(out) + ".ckpt")
@@ -218,7 +227,15 @@ def _train(kind: str, data, out, *, epochs, batch_size, lr, device, resume, val_
                 else colour, "tolerance": tolerance, "min_area": min_area, "batch_size": batch_size,
                 "optimizer": optimizer, "lr": lr, "weight_decay": weight_decay, "augment": bool(augment),
                 "amp": bool(amp), "pretrained_backbone": bool(pretrained), "pad": pad, "max_width": max_width,
-                "score_threshold": score_threshold}
+                "score_threshold": score_threshold, "init": None}
+    if init is not None and resume is not None:
+        raise PhenoError(None, "give --init (start from weights) or --resume (continue a run), not both")
+    init_state = None
+    if init is not None:
+        init_config, init_state, init_sha = _read_init(init, kind)
+        # the file's architecture, with this call's settings on top (shapes must still fit its tensors)
+        settings["config"] = {**init_config, **(config or {})}
+        settings["init"] = {"path": str(init), "sha256": init_sha}
     ckpt = None
     if resume is not None:
         ckpt = _load_checkpoint(resume, kind)
@@ -256,9 +273,16 @@ def _train(kind: str, data, out, *, epochs, batch_size, lr, device, resume, val_
     if kind == "detector":
         model_cfg = detector_config(model_cfg, settings["image_size"])
     try:
-        model = _build_model(kind, model_cfg, settings["pretrained_backbone"] if ckpt is None else False)
+        model = _build_model(kind, model_cfg, settings["pretrained_backbone"] if ckpt is None and init_state is None
+                             else False)
     except (ValueError, TypeError) as exc:
         raise PhenoError(None, f"{kind} config: {exc}") from None
+    if init_state is not None:
+        try:
+            model.load_state_dict(init_state)
+        except RuntimeError as exc:
+            raise PhenoError(init, f"weights do not fit the {kind} built with this call's settings: "
+                                   f"{str(exc).splitlines()[0]}") from None
     model.to(dev)
     params = [p for p in model.parameters() if p.requires_grad]
     if settings["optimizer"] == "sgd":
@@ -292,7 +316,8 @@ def _train(kind: str, data, out, *, epochs, batch_size, lr, device, resume, val_
         # scale jitter goes through the detector's own resize (MultiScale); the rest here
         aug_field = FieldAugment(p_scale=0.0) if settings["augment"] else None
         scales = MultiScale(model, FieldAugment.scale_range) if settings["augment"] else None
-        train_ds = DetectionDataset(train_recs, aug_field, settings["seed"])
+        lean = bool((model_cfg or {}).get("lean_classes", False))
+        train_ds = DetectionDataset(train_recs, aug_field, settings["seed"], lean=lean)
         collate = detection_collate
         loss_fn, select, show = None, "ap50", ("precision", "recall", "f1", "ap50")
         n_train_obj = sum(len(r.shapes) for r in train_recs) if all(r.fmt != "masks" for r in train_recs) else None
@@ -414,14 +439,16 @@ def train_detector(data, out, *, epochs: int | None = None, batch_size: int = 4,
                    colour=None, tolerance: int = 0, min_area: int = 64, optimizer: str | None = None,
                    weight_decay: float | None = None, workers: int | None = None, augment: bool = True,
                    amp: bool = False, pretrained: bool = True, score_threshold: float | None = None,
-                   log=None) -> dict:
+                   log=None, init=None) -> dict:
     """Fine-tune the Faster R-CNN stalk detector on the labelled images under ``data``; write the
     best model (by validation AP50) to ``out`` and a checkpoint to ``out``.ckpt after every epoch.
 
     ``image_size``: the detector's internal resize (shorter side, px; default: the model's own).
     ``label``/``colour``/``tolerance``/``min_area``: see :func:`find_records`. ``resume``: a
     checkpoint to continue from (its settings are used; ``epochs`` is the total to reach, default
-    the checkpoint's; without ``resume`` the default is 20, segmenter 30).
+    the checkpoint's; without ``resume`` the default is 20, segmenter 30). ``init``: a weights file
+    to start from instead of the ImageNet backbone (fine-tuning the shipped weights on your own
+    labels); its architecture is kept, ``config`` may change settings that keep the tensors' shapes.
     Returns the best epoch's validation figures (precision, recall, f1, ap50, ...) and where the
     files are. Raises PhenoError for bad data or settings.
     """
@@ -429,7 +456,7 @@ def train_detector(data, out, *, epochs: int | None = None, batch_size: int = 4,
                   val_fraction=val_fraction, seed=seed, config=config, image_size=image_size, progress=progress,
                   label=label, colour=colour, tolerance=tolerance, min_area=min_area, optimizer=optimizer,
                   weight_decay=weight_decay, workers=workers, augment=augment, amp=amp, pretrained=pretrained,
-                  pad=None, max_width=None, score_threshold=score_threshold, log=log or _printer(progress))
+                  pad=None, max_width=None, score_threshold=score_threshold, log=log or _printer(progress), init=init)
 
 
 def train_segmenter(data, out, *, epochs: int | None = None, batch_size: int = 8, lr: float | None = None,
@@ -438,7 +465,7 @@ def train_segmenter(data, out, *, epochs: int | None = None, batch_size: int = 8
                     colour=None, tolerance: int = 0, min_area: int = 64, optimizer: str | None = None,
                     weight_decay: float | None = None, workers: int | None = None, augment: bool = True,
                     amp: bool = False, pretrained: bool = True, pad: int = 4, max_width: int | None = None,
-                    log=None) -> dict:
+                    log=None, init=None) -> dict:
     """Fine-tune the FCN stalk segmenter on snips cut from the ground-truth boxes under ``data``
     (grown by ``pad`` px, each with its own object's mask; at their own size, or resized to
     ``image_size`` rows and at most ``max_width`` columns, default twice that); write the best model
@@ -448,7 +475,7 @@ def train_segmenter(data, out, *, epochs: int | None = None, batch_size: int = 8
                   val_fraction=val_fraction, seed=seed, config=config, image_size=image_size, progress=progress,
                   label=label, colour=colour, tolerance=tolerance, min_area=min_area, optimizer=optimizer,
                   weight_decay=weight_decay, workers=workers, augment=augment, amp=amp, pretrained=pretrained,
-                  pad=pad, max_width=max_width, score_threshold=None, log=log or _printer(progress))
+                  pad=pad, max_width=max_width, score_threshold=None, log=log or _printer(progress), init=init)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -485,9 +512,15 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--weight-decay", type=float, default=None)
     ap.add_argument("--device", default="auto", help="auto, cpu or cuda")
     ap.add_argument("--resume", default=None, help="checkpoint to continue from (OUT.ckpt)")
+    ap.add_argument("--init", default=None,
+                    help="weights file to start from (e.g. weights/detector.pt to fine-tune the shipped detector)")
     ap.add_argument("--val-fraction", type=float, default=0.15)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--config", default=None, help="model config: YAML/JSON file or inline JSON")
+    ap.add_argument("--lean", action="store_true",
+                    help="detector: lean classes (upright, down-right, down-left, read from the label masks) and "
+                         "band NMS, for crowded leaning stalks; same as --config "
+                         "'{\"lean_classes\": true, \"box_nms_thresh\": 0.7}'")
     ap.add_argument("--image-size", type=int, default=None,
                     help="detector: shorter image side inside the model (480); segmenter: resize snips to "
                          "this height (default: keep their size)")
@@ -505,13 +538,19 @@ def main(argv: list[str] | None = None) -> int:
     kw = dict(lr=a.lr, device=a.device, resume=a.resume, val_fraction=a.val_fraction, seed=a.seed,
               image_size=a.image_size, progress=not a.quiet, label=a.label, colour=a.colour, tolerance=a.tolerance,
               min_area=a.min_area, optimizer=a.optimizer, weight_decay=a.weight_decay, workers=a.workers,
-              augment=not a.no_augment, amp=a.amp, pretrained=not a.no_pretrained)
+              augment=not a.no_augment, amp=a.amp, pretrained=not a.no_pretrained, init=a.init)
     kw["epochs"] = a.epochs
     if a.batch_size is not None:
         kw["batch_size"] = a.batch_size
     data = a.data if len(a.data) > 1 else a.data[0]
     try:
         kw["config"] = _load_config(a.config)
+        if a.lean:
+            if a.kind != "detector":
+                raise PhenoError(None, "--lean is a detector option")
+            if not isinstance(kw["config"] or {}, dict):
+                raise PhenoError(None, "--config must be a mapping of detector settings")
+            kw["config"] = {"lean_classes": True, "box_nms_thresh": 0.7, **(kw["config"] or {})}
         if a.kind == "detector":
             res = train_detector(data, a.out, **kw)
         else:
