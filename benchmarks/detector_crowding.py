@@ -73,6 +73,7 @@ def main() -> int:
     ap.add_argument("--detector", default="")
     ap.add_argument("--nms", type=float, nargs="*", default=[0.2, 0.3, 0.5])
     ap.add_argument("--sizes", type=int, nargs="*", default=[480, 640])
+    ap.add_argument("--mirror", action="store_true", help="detect on each image and its mirror, fused (detect.mirror)")
     ap.add_argument("--fraction", type=float, default=None,
                     help="band width / box width for band NMS (default: a lean detector's own, else 0.3)")
     args = ap.parse_args()
@@ -100,7 +101,8 @@ def main() -> int:
         print(f"  IoU {t:.1f}: box {nms_ceiling(frames, t):.3f}   band {band_ceiling(frames, t, args.fraction):.3f}")
 
     path = weights_path(args.detector, "detector")
-    print(f"\ndetector {path} (sha256 {sha256_file(path)[:12]}), P/R/F1 at IoU 0.5, score >= 0.5")
+    print(f"\ndetector {path} (sha256 {sha256_file(path)[:12]}), P/R/F1 at IoU 0.5, score >= "
+          f"{model.roi_heads.score_thresh}{', image and mirror fused' if args.mirror else ''}")
     print(f"final NMS: {'band NMS (lean classes), band fraction ' + str(args.fraction) if lean else 'box NMS'}")
     images = [cv2.imread(str(p), cv2.IMREAD_COLOR) for p, _, _, _ in frames]
     for size in args.sizes:
@@ -112,7 +114,7 @@ def main() -> int:
                 model.roi_heads.nms_thresh = t
             tp = fp = fn = 0
             for img, (_, boxes, _, _) in zip(images, frames):
-                d = np.asarray(detect(model, img), np.float64).reshape(-1, 5)
+                d = np.asarray(detect(model, img, mirror=args.mirror), np.float64).reshape(-1, 5)
                 hit, _ = match_boxes(d[:, :4], d[:, 4], boxes)
                 tp, fp, fn = tp + int(hit.sum()), fp + int((~hit).sum()), fn + len(boxes) - int(hit.sum())
             p, r, f1 = precision_recall_f1(tp, fp, fn)

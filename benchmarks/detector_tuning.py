@@ -3,9 +3,14 @@
     .venv/bin/python benchmarks/detector_tuning.py --detector build/weights/detector_lean.pt \\
         --scenes build/synth_eval/seed_2003 build/synth_eval/seed_2004 [--write weights/detector.pt]
 
-The detector runs once per frame with band NMS switched off and a low score floor; every
-combination of score threshold, band fraction and band IoU threshold is then applied to those raw
-boxes and scored (P/R/F1 at IoU 0.5 against the true boxes). Prints the best combinations and the
+The detector runs once per frame (and once on its mirror: the detect stage's default ``mirror``)
+with band NMS switched off and a low score floor; every combination of score threshold, band
+fraction and band IoU threshold is then applied to those raw boxes as the detect stage would
+(band NMS per pass, the two passes fused, the score threshold, band NMS) and scored (P/R/F1 at
+IoU 0.5 against the true boxes). ``--no-mirror`` tunes for a single pass. Only band settings that
+keep at least ``--min-ceiling`` (0.98) of the *true* boxes through band NMS are admitted: on a
+few validation rows the settings that suppress hardest can score best by luck, and they then
+delete real stalks on more crowded rows. Prints the best combinations and the
 detector's current one. ``--write`` saves a copy of the weights whose config holds the best
 combination, with the grid's result in its meta (``tuning``). Use rows that are neither training
 nor evaluation rows: the shipped detector was tuned on seeds 2003 and 2004 and is evaluated on
@@ -24,10 +29,11 @@ import numpy as np
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from detector_crowding import truth_frames  # noqa: E402
+from detector_crowding import band_ceiling, truth_frames  # noqa: E402
 
 from phenocli.metrics import match_boxes, precision_recall_f1  # noqa: E402
 from phenocli.models.detector import LeanRoIHeads, to_tensor  # noqa: E402
+from phenocli.models import tta  # noqa: E402
 from phenocli.models.lean import LEAN_OF_LABEL, band_nms  # noqa: E402
 from phenocli.models.weights import load_weights, save_weights  # noqa: E402
 
@@ -36,30 +42,50 @@ FRACTIONS = (0.25, 0.3, 0.35, 0.4, 0.45)
 THRESHOLDS = (0.2, 0.25, 0.3, 0.35, 0.4, 0.5)
 
 
-def raw_boxes(model, frames) -> list[tuple]:
-    """(boxes, scores, leans, true boxes) per frame with band NMS off and a score floor of 0.3."""
+def _pass(model, img) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    o = model([to_tensor(img)])[0]
+    return o["boxes"].numpy(), o["scores"].numpy(), np.array([LEAN_OF_LABEL[int(v)] for v in o["labels"]], np.int64)
+
+
+def raw_boxes(model, frames, mirror: bool) -> list[tuple]:
+    """(pass, mirrored pass or None, true boxes) per frame, band NMS off, score floor tta.SCORE_FLOOR;
+    a pass is (boxes, scores, leans), the mirrored one already mapped back to the image."""
     heads = model.roi_heads
     saved = heads.band_thresh, heads.score_thresh, heads.detections_per_img
-    heads.band_thresh, heads.score_thresh, heads.detections_per_img = 1.0, 0.3, 1000
+    heads.band_thresh, heads.score_thresh, heads.detections_per_img = 1.0, tta.SCORE_FLOOR, 1000
     out = []
     try:
         with torch.no_grad():
             for path, truth, _, _ in frames:
-                o = model([to_tensor(cv2.imread(str(path), cv2.IMREAD_COLOR))])[0]
-                leans = np.array([LEAN_OF_LABEL[int(v)] for v in o["labels"]], np.int64)
-                out.append((o["boxes"].numpy(), o["scores"].numpy(), leans, truth))
+                img = cv2.imread(str(path), cv2.IMREAD_COLOR)
+                second = None
+                if mirror:
+                    b, s, lean = _pass(model, np.ascontiguousarray(img[:, ::-1]))
+                    b, lean = tta.unmirror(b, lean, img.shape[1])
+                    second = (b, s, lean)
+                out.append((_pass(model, img), second, truth))
     finally:
         heads.band_thresh, heads.score_thresh, heads.detections_per_img = saved
     return out
 
 
+def _nms(p: tuple, fraction: float, threshold: float, min_score: float = 0.0) -> tuple:
+    b, s, lean = p
+    k = np.flatnonzero(s >= min_score)
+    keep = k[band_nms(b[k], s[k], lean[k], threshold, fraction)]
+    return b[keep], s[keep], lean[keep]
+
+
 def score(raw, min_score: float, fraction: float, threshold: float) -> tuple[float, float, float]:
-    """(precision, recall, F1) of the raw boxes after the score threshold and band NMS."""
+    """(precision, recall, F1) of the raw boxes after what the detect stage does with them."""
     tp = fp = fn = 0
-    for boxes, scores, leans, truth in raw:
-        k = scores >= min_score
-        keep = band_nms(boxes[k], scores[k], leans[k], threshold, fraction)
-        hit, _ = match_boxes(boxes[k][keep], scores[k][keep], truth)
+    for first, second, truth in raw:
+        if second is None:
+            boxes, scores, _ = _nms(first, fraction, threshold, min_score)
+        else:
+            fused = tta.fuse_passes(_nms(first, fraction, threshold), _nms(second, fraction, threshold))
+            boxes, scores, _ = _nms(fused, fraction, threshold, min_score)
+        hit, _ = match_boxes(boxes, scores, truth)
         tp, fp, fn = tp + int(hit.sum()), fp + int((~hit).sum()), fn + len(truth) - int(hit.sum())
     return precision_recall_f1(tp, fp, fn)
 
@@ -69,6 +95,9 @@ def main() -> int:
     ap.add_argument("--detector", required=True)
     ap.add_argument("--scenes", type=Path, nargs="+", required=True)
     ap.add_argument("--write", type=Path, default=None, help="save the weights with the best settings here")
+    ap.add_argument("--no-mirror", action="store_true", help="tune for detect.mirror: false (one pass)")
+    ap.add_argument("--min-ceiling", type=float, default=0.98,
+                    help="admit band settings that keep at least this share of the true boxes")
     args = ap.parse_args()
     torch.set_num_threads(2)
     model, info = load_weights(args.detector, "detector")
@@ -79,17 +108,24 @@ def main() -> int:
     frames = [f for s in args.scenes for f in truth_frames(s)]
     print(f"{len(frames)} frames, {sum(len(f[1]) for f in frames)} true stalks, from "
           f"{', '.join(str(s) for s in args.scenes)}")
-    raw = raw_boxes(model, frames)
+    raw = raw_boxes(model, frames, mirror=not args.no_mirror)
+    print(f"detection: {'one pass' if args.no_mirror else 'image and mirror, fused (detect.mirror: true)'}")
+    ceilings = {(f, t): band_ceiling(frames, t, f) for f, t in itertools.product(FRACTIONS, THRESHOLDS)}
+    admitted = {k for k, v in ceilings.items() if v >= args.min_ceiling}
+    print(f"band settings keeping >= {args.min_ceiling:.0%} of the true boxes: "
+          f"{', '.join(f'{f:.2f}/{t:.2f}' for f, t in sorted(admitted))}")
     grid = []
     for s, f, t in itertools.product(SCORES, FRACTIONS, THRESHOLDS):
+        if (f, t) not in admitted:
+            continue
         p, r, f1 = score(raw, s, f, t)
         grid.append({"score_thresh": s, "band_fraction": f, "band_nms_thresh": t,
-                     "precision": p, "recall": r, "f1": f1})
+                     "precision": p, "recall": r, "f1": f1, "true_box_ceiling": ceilings[(f, t)]})
     grid.sort(key=lambda g: (-g["f1"], -g["precision"]))
     print("\nbest settings (P / R / F1 at IoU 0.5):")
     for g in grid[:10]:
         print(f"  score {g['score_thresh']:.2f}  fraction {g['band_fraction']:.2f}  band IoU {g['band_nms_thresh']:.2f}:"
-              f"  {g['precision']:.3f} / {g['recall']:.3f} / {g['f1']:.3f}")
+              f"  {g['precision']:.3f} / {g['recall']:.3f} / {g['f1']:.3f}   (true boxes kept {g['true_box_ceiling']:.3f})")
     c = info["config"]
     p, r, f1 = score(raw, c["box_score_thresh"], c["band_fraction"], c["band_nms_thresh"])
     print(f"current (score {c['box_score_thresh']}, fraction {c['band_fraction']}, band IoU {c['band_nms_thresh']}): "
@@ -99,7 +135,8 @@ def main() -> int:
         config = dict(c, box_score_thresh=best["score_thresh"], band_fraction=best["band_fraction"],
                       band_nms_thresh=best["band_nms_thresh"])
         meta = dict(info["meta"], tuning={"command": list(sys.argv), "scenes": [str(s) for s in args.scenes],
-                                          "chosen": best, "from": info["sha256"]})
+                                          "chosen": best, "mirror": not args.no_mirror,
+                                          "from": info["sha256"]})
         sha = save_weights(args.write, model, "detector", config, meta)
         print(f"wrote {args.write} (sha256 {sha})")
     return 0

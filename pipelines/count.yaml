@@ -8,6 +8,7 @@ stages:
   - detect:                 # skipped when --detections gives boxes
       weights: ""              # empty = the shipped weights/detector.pt (or --detector FILE)
       rotate90: false          # detect on the image turned 90° clockwise (the paper's option)
+      mirror: false            # true: also detect on the mirrored image and fuse the two (2x the time)
   - segment:                # masks for boxes that have none
       weights: ""              # empty = the shipped weights/segmenter.pt (or --segmenter FILE)
   - width:

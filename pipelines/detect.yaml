@@ -4,4 +4,5 @@ stages:
   - detect:
       weights: ""              # empty = the shipped weights/detector.pt
       rotate90: false          # detect on the image turned 90° clockwise, boxes mapped back
+      mirror: false            # true: also detect on the mirrored image and fuse the two (2x the time)
       min_score: 0.5

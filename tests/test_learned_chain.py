@@ -4,6 +4,7 @@ Loose bounds on two frames of the shipped example (never seen in training); benc
 measures the real figures on more frames.
 """
 
+import json
 import shutil
 from pathlib import Path
 
@@ -28,11 +29,14 @@ def test_width_and_count_run_on_raw_frames_with_the_shipped_weights(tmp_path):
     assert (out / "detections.json").exists()
     metrics = evaluate_run(out, scene / "truth" / "coco.json", None, out / "evaluation")
     got = dict(zip(metrics["metric"], metrics["value"]))
-    assert got["det_f1"] >= 0.7
-    assert got["mask_iou"] >= 0.6
-    assert got["width_n_measured"] >= 5 and got["width_mae"] <= 2.0
+    # measured with the shipped weights: F1 0.88, mask IoU 0.82, width MAE 1.03 mm over 8 stalks
+    assert got["det_f1"] >= 0.8
+    assert got["mask_iou"] >= 0.7
+    assert got["width_n_measured"] >= 5 and got["width_mae"] <= 1.6
     stalks = pd.read_csv(out / "stalks.csv")
-    assert (stalks["score"] >= 0.5).all()
+    assert (stalks["score"] >= 0.8).all()           # the shipped detector's tuned score threshold
+    anns = json.loads((out / "detections.json").read_text())["annotations"]
+    assert {a["lean"] for a in anns} <= {-1, 0, 1} and len({a["lean"] for a in anns}) >= 2
     r = CliRunner().invoke(app, ["count", str(scene), "--out", str(tmp_path / "count"), "-q"])
     assert r.exit_code == 0, r.output
     assert pd.read_csv(tmp_path / "count" / "frames.csv")["n_stalks"].min() > 0

@@ -85,3 +85,15 @@ def test_box_only_detection_is_located_but_not_measured():
     assert row["status"] == "no_mask"
     assert row["depth_m"] == pytest.approx(0.99, abs=0.01)
     assert row["x_m"] == pytest.approx(0.0, abs=0.003)
+
+
+def test_axes_a_few_rows_apart_over_the_same_columns_coincide():
+    from phenocli.stages.width import _axes_coincide
+
+    def row(x1, y1, x2, y2):
+        return {"axis_x1": x1, "axis_y1": y1, "axis_x2": x2, "axis_y2": y2}
+
+    a = row(1257.5, 339.0, 1272.5, 339.8)                       # 15 px wide
+    assert _axes_coincide(a, row(1257.5, 348.0, 1272.5, 349.2))  # 9 px lower, same columns
+    assert not _axes_coincide(a, row(1266.0, 339.0, 1290.0, 339.0))   # overlaps 6.5 of 15 px: a neighbour
+    assert not _axes_coincide(a, row(1257.5, 370.0, 1272.5, 370.0))   # 31 px lower: beyond 1.5 widths

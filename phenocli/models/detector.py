@@ -215,8 +215,51 @@ def unrotate_boxes(boxes: np.ndarray, height: int) -> np.ndarray:
     return out
 
 
-def detect(model: nn.Module, image_bgr_uint8: np.ndarray, rotate90: bool = False, with_lean: bool = False
-           ) -> list[tuple]:
+def _one_pass(model: nn.Module, img: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(boxes N×4 px, scores N, leans N) of one forward pass (eval mode, no grad)."""
+    with torch.no_grad():
+        out = model([to_tensor(img, _device(model))])[0]
+    boxes = out["boxes"].detach().to("cpu", torch.float64).numpy().reshape(-1, 4)
+    scores = out["scores"].detach().to("cpu", torch.float64).numpy().reshape(-1)
+    labels = out["labels"].detach().to("cpu").numpy().reshape(-1)
+    lean_heads = isinstance(getattr(model, "roi_heads", None), LeanRoIHeads)
+    leans = np.array([LEAN_OF_LABEL[int(v)] if lean_heads else 0 for v in labels], np.int64)
+    return boxes, scores, leans
+
+
+def final_nms(model: nn.Module, boxes: np.ndarray, scores: np.ndarray, leans: np.ndarray) -> np.ndarray:
+    """Indices kept by the model's own final NMS: band NMS for a lean-class detector, else box NMS."""
+    heads = model.roi_heads
+    if isinstance(heads, LeanRoIHeads):
+        return band_nms(boxes, scores, leans, heads.band_thresh, heads.band_fraction)
+    if not len(boxes):
+        return np.zeros(0, np.int64)
+    return box_ops.nms(torch.from_numpy(boxes).float(), torch.from_numpy(scores).float(),
+                       float(heads.nms_thresh)).numpy()
+
+
+def detect_mirrored(model: nn.Module, img: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(boxes, scores, leans) of the image and its mirror fused (:mod:`phenocli.models.tta`), then
+    the model's score threshold and final NMS. Each pass keeps boxes down to ``tta.SCORE_FLOOR``."""
+    from . import tta
+    heads = model.roi_heads
+    own = float(heads.score_thresh)
+    heads.score_thresh = min(own, tta.SCORE_FLOOR)
+    try:
+        a = _one_pass(model, img)
+        bm, sm, lm = _one_pass(model, np.ascontiguousarray(img[:, ::-1]))
+    finally:
+        heads.score_thresh = own
+    bm, lm = tta.unmirror(bm, lm, img.shape[1])
+    boxes, scores, leans = tta.fuse_passes(a, (bm, sm, lm))
+    k = np.flatnonzero(scores >= own)
+    boxes, scores, leans = boxes[k], scores[k], leans[k]
+    keep = final_nms(model, boxes, scores, leans)[: int(heads.detections_per_img)]
+    return boxes[keep], scores[keep], leans[keep]
+
+
+def detect(model: nn.Module, image_bgr_uint8: np.ndarray, rotate90: bool = False, with_lean: bool = False,
+           mirror: bool = False) -> list[tuple]:
     """Stalk boxes ``(x1, y1, x2, y2, score)`` in the image's pixels, best first; with ``with_lean``
     ``(x1, y1, x2, y2, score, lean)``, lean as in :mod:`phenocli.models.lean` (0 upright, +1
     down-right, −1 down-left; always 0 for a detector without lean classes).
@@ -224,20 +267,15 @@ def detect(model: nn.Module, image_bgr_uint8: np.ndarray, rotate90: bool = False
     Runs in eval mode under torch.no_grad on the model's device. With ``rotate90`` the image is
     turned 90° clockwise before detection (the paper's option, for detectors trained that way) and
     the boxes mapped back to the image as given (a turn swaps the diagonals, so leans flip sign).
+    With ``mirror`` it also detects on the mirrored image and fuses the two (:func:`detect_mirrored`).
     """
     img = np.asarray(image_bgr_uint8)
     height = img.shape[0]
     if rotate90:
         img = rotate_cw(img)
     model.eval()
-    with torch.no_grad():
-        out = model([to_tensor(img, _device(model))])[0]
-    boxes = out["boxes"].detach().to("cpu", torch.float64).numpy().reshape(-1, 4)
-    scores = out["scores"].detach().to("cpu", torch.float64).numpy().reshape(-1, 1)
-    labels = out["labels"].detach().to("cpu").numpy().reshape(-1)
-    lean_heads = isinstance(getattr(model, "roi_heads", None), LeanRoIHeads)
-    leans = np.array([LEAN_OF_LABEL[int(v)] if lean_heads else 0 for v in labels], np.float64).reshape(-1, 1)
-    rows = np.concatenate([boxes, scores, leans], axis=1)
+    boxes, scores, leans = detect_mirrored(model, img) if mirror else _one_pass(model, img)
+    rows = np.concatenate([boxes, scores.reshape(-1, 1), leans.reshape(-1, 1).astype(np.float64)], axis=1)
     if rotate90:
         rows = unrotate_boxes(rows, height)
         rows[:, 5] = -rows[:, 5]

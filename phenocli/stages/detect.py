@@ -19,6 +19,8 @@ DEFAULTS = {
     "weights": "",              # detector weights file; empty = the shipped weights/detector.pt
     "rotate90": False,          # detect on the image turned 90° clockwise (the paper's option), boxes mapped back
     "min_score": 0.5,           # keep boxes scoring at least this
+    "mirror": False,            # also detect on the mirrored image and fuse (models/tta.py): fewer misses and
+                                # spurious boxes for twice the detection time
     "threads": 1,               # CPU threads for the network (1 is fastest on a shared 2-core machine)
 }
 
@@ -27,6 +29,8 @@ def validate_params(p: dict) -> list[str]:
     errs = []
     if not 0.0 <= float(p.get("min_score", -1)) <= 1.0:
         errs.append("min_score must be between 0 and 1")
+    if not isinstance(p.get("mirror", False), bool):
+        errs.append("mirror must be true or false")
     if not isinstance(p.get("threads"), int) or p.get("threads") < 1:
         errs.append("threads must be a whole number >= 1")
     return errs
@@ -55,7 +59,8 @@ def load_model(param: str, kind: str, threads: int = 1):
 def detect_frame(model, image_bgr: np.ndarray, params: dict) -> list[Detection]:
     """Boxes (pixel edges, x2/y2 exclusive) with scores, best first, for one image."""
     from ..models.detector import detect
-    boxes = detect(model, image_bgr, rotate90=bool(params.get("rotate90", False)), with_lean=True)
+    boxes = detect(model, image_bgr, rotate90=bool(params.get("rotate90", False)), with_lean=True,
+                   mirror=bool(params.get("mirror", False)))
     keep = [b for b in boxes if b[4] >= params.get("min_score", 0.0)]
     return [Detection(k, float(x1), float(y1), float(x2), float(y2), float(s), lean=int(lean))
             for k, (x1, y1, x2, y2, s, lean) in enumerate(keep)]

@@ -329,13 +329,15 @@ AXIS_FIELDS = ("width_px", "width_mm", "width_mm_paper", "height_cm", "axis_angl
 
 def _axes_coincide(a: dict, b: dict) -> bool:
     """Whether two rows' axes cover the same stretch of image: they overlap along x by at least half
-    the shorter one and lie within half the longer one's length of each other in y (px)."""
+    the shorter one and lie within 1.5 times the longer one's length of each other in y (px). Both
+    lie in the band at the set height, where only one stalk can be seen at a given column, so
+    axes a few rows apart over the same columns are the same stalk's."""
     ax = sorted((a["axis_x1"], a["axis_x2"]))
     bx = sorted((b["axis_x1"], b["axis_x2"]))
     overlap = min(ax[1], bx[1]) - max(ax[0], bx[0])
     la, lb = ax[1] - ax[0], bx[1] - bx[0]
     dy = abs(0.5 * (a["axis_y1"] + a["axis_y2"]) - 0.5 * (b["axis_y1"] + b["axis_y2"]))
-    return overlap >= 0.5 * min(la, lb) and dy <= max(3.0, 0.5 * max(la, lb))
+    return overlap >= 0.5 * min(la, lb) and dy <= max(3.0, 1.5 * max(la, lb))
 
 
 def drop_shared_axes(rows: list[dict]) -> None:
