@@ -55,7 +55,7 @@ def segment_frame(model, image_bgr: np.ndarray, detections: list[Detection], par
             mask &= inside
             if det.lean and params.get("lean_corridor", True):
                 # a leaning stalk's box also holds the far corners of its neighbours' boxes
-                from ..models.lean import corridor_mask
+                from ..models.lean import corridor_mask   # here: importing phenocli.models imports torch
                 mask &= corridor_mask((det.x1, det.y1, det.x2, det.y2), int(det.lean), h, w)
         det.rle, det.polygons = encode_rle(mask), None
     return detections

@@ -43,6 +43,7 @@ import numpy as np
 
 from ..detections import Detection
 from ..errors import PhenoError
+from ..models.lean import LABEL_OF_LEAN, UPRIGHT, lean_of_mask
 
 IMAGE_EXTS = (".jpg", ".jpeg", ".png", ".tif", ".tiff", ".bmp")
 MAX_DEPTH = 3            # how deep a data folder is searched for data sets
@@ -687,7 +688,6 @@ class DetectionDataset:
         n = len(s["boxes"])
         if not self.lean:
             return np.ones(n, np.int64)
-        from ..models.lean import LABEL_OF_LEAN, UPRIGHT, lean_of_mask
         masks, has = s.get("masks"), s.get("has_mask")
         if masks is None:
             return np.full(n, LABEL_OF_LEAN[UPRIGHT], np.int64)
