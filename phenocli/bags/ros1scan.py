@@ -73,6 +73,17 @@ class _Cut(Exception):
         self.fields, self.partial = fields, partial
 
 
+def _length(raw: bytes, where: str, what: str) -> int:
+    """The little-endian uint32 length prefix ``raw``; ValueError if the file ended ``where`` or the
+    ``what`` length is beyond MAX_RECORD (a garbled file, not a record to allocate)."""
+    if len(raw) < 4:
+        raise ValueError(f"file ends {where}")
+    (n,) = struct.unpack("<I", raw)
+    if n > MAX_RECORD:
+        raise ValueError(f"implausible record {what} length {n}")
+    return n
+
+
 def _read_record(f: BinaryIO) -> tuple[dict[str, bytes], bytes] | None:
     """(header fields, data) of the next record; None at a clean end of file.
 
@@ -82,21 +93,12 @@ def _read_record(f: BinaryIO) -> tuple[dict[str, bytes], bytes] | None:
     raw = f.read(4)
     if not raw:
         return None
-    if len(raw) < 4:
-        raise ValueError("file ends inside a record length")
-    (hlen,) = struct.unpack("<I", raw)
-    if hlen > MAX_RECORD:
-        raise ValueError(f"implausible record header length {hlen}")
+    hlen = _length(raw, "inside a record length", "header")
     header = f.read(hlen)
     if len(header) < hlen:
         raise ValueError("file ends inside a record header")
     fields = _fields(header)
-    raw = f.read(4)
-    if len(raw) < 4:
-        raise ValueError("file ends before a record's data")
-    (dlen,) = struct.unpack("<I", raw)
-    if dlen > MAX_RECORD:
-        raise ValueError(f"implausible record data length {dlen}")
+    dlen = _length(f.read(4), "before a record's data", "data")
     data = f.read(dlen)
     if len(data) < dlen:
         raise _Cut(fields, data, dlen)

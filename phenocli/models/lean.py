@@ -94,16 +94,23 @@ def corridor_polygon(box, lean: int) -> np.ndarray:
 
 
 def corridor_mask(box, lean: int, height: int, width: int) -> np.ndarray:
-    """bool height×width: the pixels whose centres lie in :func:`corridor_polygon` and in the box."""
-    m = np.zeros((height, width), np.uint8)
-    # pixel (c, r) covers [c, c+1) × [r, r+1): shift by half a pixel so fillPoly tests centres
-    poly = corridor_polygon(box, lean) - 0.5
-    cv2.fillPoly(m, [np.round(poly * 16).astype(np.int32)], 1, lineType=cv2.LINE_8, shift=4)
-    x1, y1, x2, y2 = box[:4]
+    """bool height×width: the pixels whose centres lie in :func:`corridor_polygon` and in the box.
+
+    Pixel (c, r) covers [c, c+1) × [r, r+1), so its centre is (c + 0.5, r + 0.5). The test is
+    exact and the same wherever the box lies, so a mask built for a snip window equals the
+    full-image mask cut to that window.
+    """
+    x1, y1, x2, y2 = (float(v) for v in box[:4])
     cols = np.arange(width) + 0.5
     rows = np.arange(height) + 0.5
     inside = ((rows >= y1) & (rows < y2))[:, None] & ((cols >= x1) & (cols < x2))[None, :]
-    return (m > 0) & inside
+    if lean == UPRIGHT:
+        return inside
+    poly = corridor_polygon(box, lean).astype(np.float64)
+    top, bottom = 0.5 * (poly[0, 0] + poly[1, 0]), 0.5 * (poly[2, 0] + poly[3, 0])
+    half = 0.5 * (poly[1, 0] - poly[0, 0])
+    centre = top + (rows - y1) / max(y2 - y1, 1e-9) * (bottom - top)
+    return inside & (np.abs(cols[None, :] - centre[:, None]) <= half)
 
 
 def band_iou(a: np.ndarray, b: np.ndarray) -> float:

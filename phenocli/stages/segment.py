@@ -54,8 +54,10 @@ def segment_frame(model, image_bgr: np.ndarray, detections: list[Detection], par
             inside[by1:by2, bx1:bx2] = True
             mask &= inside
             if det.lean and params.get("lean_corridor", True):
-                # a leaning stalk's box also holds the far corners of its neighbours' boxes
+                # a leaning stalk's box also holds the far corners of its neighbours' boxes; the
+                # corridor lies inside the box, so it is built for the snip window only
                 from ..models.lean import corridor_mask   # here: importing phenocli.models imports torch
-                mask &= corridor_mask((det.x1, det.y1, det.x2, det.y2), int(det.lean), h, w)
+                box = (det.x1 - x1, det.y1 - y1, det.x2 - x1, det.y2 - y1)
+                mask[y1:y2, x1:x2] &= corridor_mask(box, int(det.lean), y2 - y1, x2 - x1)
         det.rle, det.polygons = encode_rle(mask), None
     return detections
