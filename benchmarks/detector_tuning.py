@@ -37,7 +37,7 @@ from phenocli.models import tta  # noqa: E402
 from phenocli.models.lean import LEAN_OF_LABEL, band_nms  # noqa: E402
 from phenocli.models.weights import load_weights, save_weights  # noqa: E402
 
-SCORES = (0.4, 0.5, 0.6, 0.7, 0.8)
+SCORES = (0.4, 0.5, 0.6, 0.7, 0.8, 0.85, 0.9)
 FRACTIONS = (0.25, 0.3, 0.35, 0.4, 0.45)
 THRESHOLDS = (0.2, 0.25, 0.3, 0.35, 0.4, 0.5)
 

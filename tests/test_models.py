@@ -133,6 +133,20 @@ def test_detector_defaults_and_transform():
         build_detector({"nms": 0.3}, pretrained_backbone=False)
 
 
+def test_box_head_sample_thresholds():
+    # proposals at IoU 0.3, 0.55 and 0.7 with one true box 10 px wide and 100 px tall
+    gt = [torch.tensor([[0.0, 0.0, 10.0, 100.0]])]
+    proposals = [torch.tensor([[0.0, 0.0, 10.0, 30.0], [0.0, 0.0, 10.0, 55.0], [0.0, 0.0, 10.0, 70.0]])]
+    labels = [torch.tensor([1])]
+    _, default = build_detector(pretrained_backbone=False).roi_heads.assign_targets_to_proposals(proposals, gt, labels)
+    assert default[0].tolist() == [0, 1, 1]                     # background below 0.5, stalk from 0.5
+    strict = build_detector({"box_fg_iou_thresh": 0.6}, pretrained_backbone=False)
+    _, got = strict.roi_heads.assign_targets_to_proposals(proposals, gt, labels)
+    assert got[0].tolist() == [0, -1, 1]                        # 0.55 lies between bg 0.5 and fg 0.6: not sampled
+    with pytest.raises(ValueError, match="must satisfy 0 < bg <= fg <= 1"):
+        build_detector({"box_fg_iou_thresh": 0.4}, pretrained_backbone=False)
+
+
 def test_detect_runs_and_boxes_are_in_image_pixels():
     torch.manual_seed(0)
     model = build_detector({**TINY_DET, "box_score_thresh": 0.0}, pretrained_backbone=False)

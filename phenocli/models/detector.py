@@ -39,6 +39,8 @@ DETECTOR_DEFAULTS: dict = {
     "box_nms_thresh": 0.2,              # final NMS IoU: low, as in the paper, so one stalk gives one box even where boxes crowd
     "box_score_thresh": 0.5,            # final boxes scoring below this are dropped (the count stage's min_score can filter higher)
     "box_detections_per_img": 100,      # most boxes returned per image
+    "box_fg_iou_thresh": 0.5,           # training: a proposal this close (IoU) to a true box is a stalk sample for the box head
+    "box_bg_iou_thresh": 0.5,           # ... and one below this is background; proposals in between are not sampled
     "representation_size": 256,         # width of the box head's two fully connected layers (small: one class, small file)
     "roi_output_size": 7,               # RoIAlign output per box (7x7, torchvision's)
     "image_mean": [127 / 255] * 3,      # torchvision's (x - mean) / std on RGB 0..1 == EfficientNet's (x - 127) / 128 on 0..255
@@ -141,6 +143,9 @@ def build_detector(config: dict | None = None, pretrained_backbone: bool = True)
     backbone (for training); a model whose weights come from a phenocli weights file is built without.
     """
     c = resolve_config(DETECTOR_DEFAULTS, config, "detector")
+    if not 0.0 < float(c["box_bg_iou_thresh"]) <= float(c["box_fg_iou_thresh"]) <= 1.0:
+        raise ValueError(f"box_bg_iou_thresh ({c['box_bg_iou_thresh']}) and box_fg_iou_thresh "
+                         f"({c['box_fg_iou_thresh']}) must satisfy 0 < bg <= fg <= 1")
     body = build_backbone(pretrained=pretrained_backbone, frozen_bn=bool(c["frozen_bn"]),
                           frozen_blocks=int(c["frozen_blocks"]))
     backbone = BackboneWithFPN(body, int(c["fpn_channels"]))
@@ -164,6 +169,8 @@ def build_detector(config: dict | None = None, pretrained_backbone: bool = True)
         box_nms_thresh=float(c["box_nms_thresh"]),
         box_score_thresh=float(c["box_score_thresh"]),
         box_detections_per_img=int(c["box_detections_per_img"]),
+        box_fg_iou_thresh=float(c["box_fg_iou_thresh"]),
+        box_bg_iou_thresh=float(c["box_bg_iou_thresh"]),
     )
     if lean:
         # same heads, same parameters; only the final step differs, so the class is swapped in place
