@@ -26,9 +26,8 @@ import torchvision
 
 from phenocli.detections import rasterize_polygons
 from phenocli.metrics import box_iou, match_boxes, precision_recall_f1
-from phenocli.models.detector import LeanRoIHeads
+from phenocli.models.detector import LeanRoIHeads, detect
 from phenocli.models.lean import band_nms, lean_of_mask
-from phenocli.models.detector import detect
 from phenocli.models.weights import sha256_file
 from phenocli.stages.detect import load_model, weights_path
 

@@ -32,19 +32,14 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from detector_crowding import band_ceiling, truth_frames  # noqa: E402
 
 from phenocli.metrics import match_boxes, precision_recall_f1  # noqa: E402
-from phenocli.models.detector import LeanRoIHeads, to_tensor  # noqa: E402
+from phenocli.models.detector import LeanRoIHeads, mirrored_pass, one_pass  # noqa: E402
 from phenocli.models import tta  # noqa: E402
-from phenocli.models.lean import LEAN_OF_LABEL, band_nms  # noqa: E402
+from phenocli.models.lean import band_nms  # noqa: E402
 from phenocli.models.weights import load_weights, save_weights  # noqa: E402
 
 SCORES = (0.4, 0.5, 0.6, 0.7, 0.8, 0.85, 0.9)
 FRACTIONS = (0.25, 0.3, 0.35, 0.4, 0.45)
 THRESHOLDS = (0.2, 0.25, 0.3, 0.35, 0.4, 0.5)
-
-
-def _pass(model, img) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    o = model([to_tensor(img)])[0]
-    return o["boxes"].numpy(), o["scores"].numpy(), np.array([LEAN_OF_LABEL[int(v)] for v in o["labels"]], np.int64)
 
 
 def raw_boxes(model, frames, mirror: bool) -> list[tuple]:
@@ -55,15 +50,9 @@ def raw_boxes(model, frames, mirror: bool) -> list[tuple]:
     heads.band_thresh, heads.score_thresh, heads.detections_per_img = 1.0, tta.SCORE_FLOOR, 1000
     out = []
     try:
-        with torch.no_grad():
-            for path, truth, _, _ in frames:
-                img = cv2.imread(str(path), cv2.IMREAD_COLOR)
-                second = None
-                if mirror:
-                    b, s, lean = _pass(model, np.ascontiguousarray(img[:, ::-1]))
-                    b, lean = tta.unmirror(b, lean, img.shape[1])
-                    second = (b, s, lean)
-                out.append((_pass(model, img), second, truth))
+        for path, truth, _, _ in frames:
+            img = cv2.imread(str(path), cv2.IMREAD_COLOR)
+            out.append((one_pass(model, img), mirrored_pass(model, img) if mirror else None, truth))
     finally:
         heads.band_thresh, heads.score_thresh, heads.detections_per_img = saved
     return out

@@ -222,8 +222,8 @@ def unrotate_boxes(boxes: np.ndarray, height: int) -> np.ndarray:
     return out
 
 
-def _one_pass(model: nn.Module, img: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(boxes N×4 px, scores N, leans N) of one forward pass (eval mode, no grad)."""
+def one_pass(model: nn.Module, img: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(boxes N×4 px, scores N, leans N) of one forward pass (no grad; the caller sets eval mode)."""
     with torch.no_grad():
         out = model([to_tensor(img, _device(model))])[0]
     boxes = out["boxes"].detach().to("cpu", torch.float64).numpy().reshape(-1, 4)
@@ -245,6 +245,14 @@ def final_nms(model: nn.Module, boxes: np.ndarray, scores: np.ndarray, leans: np
                        float(heads.nms_thresh)).numpy()
 
 
+def mirrored_pass(model: nn.Module, img: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """:func:`one_pass` on the left–right mirror of ``img``, its boxes and leans mapped back to ``img``."""
+    from . import tta
+    boxes, scores, leans = one_pass(model, np.ascontiguousarray(img[:, ::-1]))
+    boxes, leans = tta.unmirror(boxes, leans, img.shape[1])
+    return boxes, scores, leans
+
+
 def detect_mirrored(model: nn.Module, img: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(boxes, scores, leans) of the image and its mirror fused (:mod:`phenocli.models.tta`), then
     the model's score threshold and final NMS. Each pass keeps boxes down to ``tta.SCORE_FLOOR``."""
@@ -253,12 +261,11 @@ def detect_mirrored(model: nn.Module, img: np.ndarray) -> tuple[np.ndarray, np.n
     own = float(heads.score_thresh)
     heads.score_thresh = min(own, tta.SCORE_FLOOR)
     try:
-        a = _one_pass(model, img)
-        bm, sm, lm = _one_pass(model, np.ascontiguousarray(img[:, ::-1]))
+        a = one_pass(model, img)
+        b = mirrored_pass(model, img)
     finally:
         heads.score_thresh = own
-    bm, lm = tta.unmirror(bm, lm, img.shape[1])
-    boxes, scores, leans = tta.fuse_passes(a, (bm, sm, lm))
+    boxes, scores, leans = tta.fuse_passes(a, b)
     k = np.flatnonzero(scores >= own)
     boxes, scores, leans = boxes[k], scores[k], leans[k]
     keep = final_nms(model, boxes, scores, leans)[: int(heads.detections_per_img)]
@@ -281,7 +288,7 @@ def detect(model: nn.Module, image_bgr_uint8: np.ndarray, rotate90: bool = False
     if rotate90:
         img = rotate_cw(img)
     model.eval()
-    boxes, scores, leans = detect_mirrored(model, img) if mirror else _one_pass(model, img)
+    boxes, scores, leans = detect_mirrored(model, img) if mirror else one_pass(model, img)
     rows = np.concatenate([boxes, scores.reshape(-1, 1), leans.reshape(-1, 1).astype(np.float64)], axis=1)
     if rotate90:
         rows = unrotate_boxes(rows, height)
