@@ -147,6 +147,23 @@ def test_box_head_sample_thresholds():
         build_detector({"box_fg_iou_thresh": 0.4}, pretrained_backbone=False)
 
 
+def test_fpn_strides_add_a_finer_level_and_bad_ones_are_refused():
+    default = build_detector(pretrained_backbone=False)
+    fine = build_detector({"fpn_strides": [4, 8, 16, 32], "anchor_sizes": [[16], [32], [64], [128], [256]]},
+                          pretrained_backbone=False)
+    # the default keeps the shipped weights' layout: three lateral convs on the 40/112/320-channel maps
+    assert [m[0].in_channels for m in default.backbone.fpn.inner_blocks] == [40, 112, 320]
+    assert [m[0].in_channels for m in fine.backbone.fpn.inner_blocks] == [24, 40, 112, 320]
+    feats = fine.backbone(torch.zeros(1, 3, 96, 128))
+    assert [tuple(v.shape[-2:]) for v in feats.values()] == [(24, 32), (12, 16), (6, 8), (3, 4), (2, 2)]
+    assert fine.roi_heads.box_roi_pool.featmap_names == ["0", "1", "2", "3"]
+    with pytest.raises(ValueError, match="anchor_sizes needs one entry per FPN level \\(5\\)"):
+        build_detector({"fpn_strides": [4, 8, 16, 32]}, pretrained_backbone=False)
+    for bad in ([8, 4, 16], [2, 8], [8, 12], []):
+        with pytest.raises(ValueError, match="fpn_strides must be increasing"):
+            build_detector({"fpn_strides": bad}, pretrained_backbone=False)
+
+
 def test_detect_runs_and_boxes_are_in_image_pixels():
     torch.manual_seed(0)
     model = build_detector({**TINY_DET, "box_score_thresh": 0.0}, pretrained_backbone=False)

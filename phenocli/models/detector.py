@@ -22,13 +22,14 @@ from torchvision.ops import boxes as box_ops
 from torchvision.ops import FeaturePyramidNetwork, MultiScaleRoIAlign
 from torchvision.ops.feature_pyramid_network import LastLevelMaxPool
 
-from .backbone import FEATURE_CHANNELS, build_backbone
+from .backbone import LEVEL_CHANNELS, build_backbone
 from .lean import LEAN_OF_LABEL, band_nms
 
 DETECTOR_DEFAULTS: dict = {
     "min_size": 480,                    # shorter image side is resized to this (1280x960 -> 640x480) for speed; boxes come back in original pixels
     "max_size": 640,                    # ... unless the longer side would exceed this
     "fpn_channels": 96,                 # FPN width: light enough for CPU inference and a small weights file
+    "fpn_strides": [8, 16, 32],         # backbone maps the FPN reads (px per cell); 4 adds a finer level (anchor_sizes needs one more entry)
     "anchor_sizes": [[32], [64], [128], [256]],   # anchor scale (sqrt of area, resized px) per FPN level: strides 8, 16, 32, 64
     "aspect_ratios": [2.0, 4.0, 8.0, 16.0],       # anchor height/width (torchvision's h/w): stalks are 10-60 px wide and most of the image tall
     "rpn_pre_nms_top_n_train": 2000,    # RPN proposals kept before NMS, training (many: rows are crowded)
@@ -64,20 +65,24 @@ def resolve_config(defaults: dict, config: dict | None, what: str) -> dict:
 
 
 class BackboneWithFPN(nn.Module):
-    """EfficientNet-Lite0 stride-8/16/32 maps through an FPN, plus a max-pooled stride-64 level.
+    """EfficientNet-Lite0 maps at ``strides`` (default 8, 16, 32) through an FPN, plus a max-pooled
+    level at twice the coarsest stride.
 
-    Outputs '0', '1', '2', 'pool' with ``out_channels`` channels each, as torchvision's
+    Outputs '0', '1', … (finest first) and 'pool', ``out_channels`` channels each, as torchvision's
     BackboneWithFPN does for ResNets.
     """
 
-    def __init__(self, body: nn.Module, out_channels: int):
+    def __init__(self, body: nn.Module, out_channels: int, strides: tuple[int, ...] = (8, 16, 32)):
         super().__init__()
         self.body = body
-        self.fpn = FeaturePyramidNetwork(list(FEATURE_CHANNELS), out_channels, extra_blocks=LastLevelMaxPool())
+        self.strides = tuple(int(s) for s in strides)
+        self.fpn = FeaturePyramidNetwork([LEVEL_CHANNELS[s] for s in self.strides], out_channels,
+                                         extra_blocks=LastLevelMaxPool())
         self.out_channels = out_channels
 
     def forward(self, x: torch.Tensor) -> OrderedDict[str, torch.Tensor]:
-        return self.fpn(self.body.forward_features(x))
+        lv = self.body.forward_levels(x)
+        return self.fpn(OrderedDict((str(i), lv[s]) for i, s in enumerate(self.strides)))
 
 
 def transform_and_rpn_kwargs(c: dict, anchors: AnchorGenerator) -> dict:
@@ -148,9 +153,13 @@ def build_detector(config: dict | None = None, pretrained_backbone: bool = True)
                          f"({c['box_fg_iou_thresh']}) must satisfy 0 < bg <= fg <= 1")
     body = build_backbone(pretrained=pretrained_backbone, frozen_bn=bool(c["frozen_bn"]),
                           frozen_blocks=int(c["frozen_blocks"]))
-    backbone = BackboneWithFPN(body, int(c["fpn_channels"]))
+    strides = tuple(int(v) for v in c["fpn_strides"])
+    if not strides or list(strides) != sorted(set(strides)) or any(v not in LEVEL_CHANNELS or v < 4 for v in strides):
+        raise ValueError(f"fpn_strides must be increasing values from {[v for v in LEVEL_CHANNELS if v >= 4]}, "
+                         f"got {list(c['fpn_strides'])}")
+    backbone = BackboneWithFPN(body, int(c["fpn_channels"]), strides)
     sizes = tuple(tuple(int(s) for s in level) for level in c["anchor_sizes"])
-    n_levels = len(FEATURE_CHANNELS) + 1
+    n_levels = len(strides) + 1
     if len(sizes) != n_levels:
         raise ValueError(f"anchor_sizes needs one entry per FPN level ({n_levels}), got {len(sizes)}")
     ratios = (tuple(float(r) for r in c["aspect_ratios"]),) * n_levels
@@ -163,7 +172,8 @@ def build_detector(config: dict | None = None, pretrained_backbone: bool = True)
         num_classes=None,
         **transform_and_rpn_kwargs(c, anchors),
         rpn_nms_thresh=float(c["rpn_nms_thresh"]),
-        box_roi_pool=MultiScaleRoIAlign(featmap_names=["0", "1", "2"], output_size=res, sampling_ratio=2),
+        box_roi_pool=MultiScaleRoIAlign(featmap_names=[str(i) for i in range(len(strides))], output_size=res,
+                                        sampling_ratio=2),
         box_head=TwoMLPHead(backbone.out_channels * res * res, rep),
         box_predictor=FastRCNNPredictor(rep, 4 if lean else 2),
         box_nms_thresh=float(c["box_nms_thresh"]),
