@@ -161,10 +161,10 @@ class EfficientNetLite0(nn.Module):
                 out[self._level_end[i]] = x
         return out
 
-    def forward_features(self, x: torch.Tensor) -> OrderedDict[str, torch.Tensor]:
-        """The stride-8, -16, -32 maps as '0', '1', '2' (40, 112, 320 channels), for an FPN."""
+    def forward_features(self, x: torch.Tensor, strides: tuple[int, ...] = (8, 16, 32)) -> OrderedDict[str, torch.Tensor]:
+        """The maps at ``strides`` as '0', '1', … (default stride 8, 16, 32: 40, 112, 320 channels), for an FPN."""
         lv = self.forward_levels(x)
-        return OrderedDict([("0", lv[8]), ("1", lv[16]), ("2", lv[32])])
+        return OrderedDict((str(i), lv[s]) for i, s in enumerate(strides))
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         if not self.classifier:

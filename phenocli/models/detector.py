@@ -74,15 +74,17 @@ class BackboneWithFPN(nn.Module):
 
     def __init__(self, body: nn.Module, out_channels: int, strides: tuple[int, ...] = (8, 16, 32)):
         super().__init__()
-        self.body = body
+        allowed = [s for s in LEVEL_CHANNELS if s >= 4]     # stride 2 is too costly for an FPN
         self.strides = tuple(int(s) for s in strides)
+        if not self.strides or list(self.strides) != sorted(set(self.strides)) or not set(self.strides) <= set(allowed):
+            raise ValueError(f"fpn_strides must be increasing values from {allowed}, got {list(strides)}")
+        self.body = body
         self.fpn = FeaturePyramidNetwork([LEVEL_CHANNELS[s] for s in self.strides], out_channels,
                                          extra_blocks=LastLevelMaxPool())
         self.out_channels = out_channels
 
     def forward(self, x: torch.Tensor) -> OrderedDict[str, torch.Tensor]:
-        lv = self.body.forward_levels(x)
-        return self.fpn(OrderedDict((str(i), lv[s]) for i, s in enumerate(self.strides)))
+        return self.fpn(self.body.forward_features(x, self.strides))
 
 
 def transform_and_rpn_kwargs(c: dict, anchors: AnchorGenerator) -> dict:
@@ -153,13 +155,9 @@ def build_detector(config: dict | None = None, pretrained_backbone: bool = True)
                          f"({c['box_fg_iou_thresh']}) must satisfy 0 < bg <= fg <= 1")
     body = build_backbone(pretrained=pretrained_backbone, frozen_bn=bool(c["frozen_bn"]),
                           frozen_blocks=int(c["frozen_blocks"]))
-    strides = tuple(int(v) for v in c["fpn_strides"])
-    if not strides or list(strides) != sorted(set(strides)) or any(v not in LEVEL_CHANNELS or v < 4 for v in strides):
-        raise ValueError(f"fpn_strides must be increasing values from {[v for v in LEVEL_CHANNELS if v >= 4]}, "
-                         f"got {list(c['fpn_strides'])}")
-    backbone = BackboneWithFPN(body, int(c["fpn_channels"]), strides)
+    backbone = BackboneWithFPN(body, int(c["fpn_channels"]), c["fpn_strides"])
     sizes = tuple(tuple(int(s) for s in level) for level in c["anchor_sizes"])
-    n_levels = len(strides) + 1
+    n_levels = len(backbone.strides) + 1
     if len(sizes) != n_levels:
         raise ValueError(f"anchor_sizes needs one entry per FPN level ({n_levels}), got {len(sizes)}")
     ratios = (tuple(float(r) for r in c["aspect_ratios"]),) * n_levels
@@ -172,7 +170,7 @@ def build_detector(config: dict | None = None, pretrained_backbone: bool = True)
         num_classes=None,
         **transform_and_rpn_kwargs(c, anchors),
         rpn_nms_thresh=float(c["rpn_nms_thresh"]),
-        box_roi_pool=MultiScaleRoIAlign(featmap_names=[str(i) for i in range(len(strides))], output_size=res,
+        box_roi_pool=MultiScaleRoIAlign(featmap_names=[str(i) for i in range(len(backbone.strides))], output_size=res,
                                         sampling_ratio=2),
         box_head=TwoMLPHead(backbone.out_channels * res * res, rep),
         box_predictor=FastRCNNPredictor(rep, 4 if lean else 2),
