@@ -9,7 +9,11 @@ boxes through NMS (larger visible area first) and prints the recall that survive
 for any box detector at that threshold; beside it the same for band NMS (phenocli.models.lean),
 with each true box's lean read from its true mask. The second runs the detector at each
 threshold (box NMS for a one-class detector, band NMS for a lean-class one) and internal image
-size and prints P/R/F1 at IoU 0.5, so the gap to the ceiling is visible.
+size and prints P/R/F1 at IoU 0.5, so the gap to the ceiling is visible. The third runs the
+detector with its final NMS off and prints, per score floor, the fraction of true boxes that some
+candidate at that score covers at IoU 0.5: the recall a perfect duplicate remover could reach
+there. Where it is far above the detector's recall, the stalks are lost to duplicate removal;
+where it is close, to scoring.
 """
 
 from __future__ import annotations
@@ -66,6 +70,39 @@ def band_ceiling(frames, threshold: float, fraction: float) -> float:
     return kept / max(sum(len(b) for _, b, _, _ in frames), 1)
 
 
+def candidate_coverage(truths: list[np.ndarray], candidates: list[np.ndarray], floors) -> list[float]:
+    """Per score floor, the fraction of true boxes (x1 y1 x2 y2 px, one array per frame) overlapped at
+    IoU >= 0.5 by at least one candidate (x1 y1 x2 y2 score rows) scoring at least that floor."""
+    n = sum(len(t) for t in truths)
+    out = []
+    for floor in floors:
+        covered = 0
+        for t, c in zip(truths, candidates):
+            c = c[c[:, 4] >= floor]
+            if len(t) and len(c):
+                covered += int((box_iou(t, c[:, :4]) >= 0.5).any(axis=1).sum())
+        out.append(covered / max(n, 1))
+    return out
+
+
+def raw_candidates(model, images: list[np.ndarray], floor: float = 0.05) -> list[np.ndarray]:
+    """The detector's boxes with its final NMS off (band IoU / box IoU threshold above 1) and its score
+    threshold lowered to ``floor``: N×5 (x1 y1 x2 y2 score) per image. The model's settings are restored."""
+    heads = model.roi_heads
+    saved = (heads.score_thresh, heads.nms_thresh, heads.detections_per_img, getattr(heads, "band_thresh", None))
+    heads.score_thresh, heads.detections_per_img = floor, 1000
+    if isinstance(heads, LeanRoIHeads):
+        heads.band_thresh = 1.01      # lean boxes that nearly coincide are still merged at the model's box IoU
+    else:
+        heads.nms_thresh = 1.01
+    try:
+        return [np.asarray(detect(model, img), np.float64).reshape(-1, 5) for img in images]
+    finally:
+        heads.score_thresh, heads.nms_thresh, heads.detections_per_img = saved[:3]
+        if saved[3] is not None:
+            heads.band_thresh = saved[3]
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("scenes", type=Path, nargs="+")
@@ -104,6 +141,10 @@ def main() -> int:
           f"{model.roi_heads.score_thresh}{', image and mirror fused' if args.mirror else ''}")
     print(f"final NMS: {'band NMS (lean classes), band fraction ' + str(args.fraction) if lean else 'box NMS'}")
     images = [cv2.imread(str(p), cv2.IMREAD_COLOR) for p, _, _, _ in frames]
+    floors = [0.3, 0.5, 0.7, 0.8, 0.9]
+    cover = candidate_coverage([f[1] for f in frames], raw_candidates(model, images), floors)
+    print("true boxes covered (IoU >= 0.5) by a candidate before final NMS, per score floor: "
+          + "  ".join(f"{fl:.1f}: {c:.3f}" for fl, c in zip(floors, cover)))
     for size in args.sizes:
         model.transform.min_size, model.transform.max_size = (size,), int(round(size * 4 / 3))
         for t in args.nms:
