@@ -9,7 +9,7 @@ boxes through NMS (larger visible area first) and prints the recall that survive
 for any box detector at that threshold; beside it the same for band NMS (phenocli.models.lean),
 with each true box's lean read from its true mask. The second runs the detector at each
 threshold (box NMS for a one-class detector, band NMS for a lean-class one) and internal image
-size and prints P/R/F1 at IoU 0.5, so the gap to the ceiling is visible. The third runs the
+size and prints P/R/F1 at IoU 0.5, so the gap to the ceiling is visible. Before it, a line runs the
 detector with its final NMS off and prints, per score floor, the fraction of true boxes that some
 candidate at that score covers at IoU 0.5: the recall a perfect duplicate remover could reach
 there. Where it is far above the detector's recall, the stalks are lost to duplicate removal;
