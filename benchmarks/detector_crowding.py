@@ -30,7 +30,7 @@ import torchvision
 
 from phenocli.detections import rasterize_polygons
 from phenocli.metrics import box_iou, match_boxes, precision_recall_f1
-from phenocli.models.detector import LeanRoIHeads, detect
+from phenocli.models.detector import LeanRoIHeads, detect, final_nms_off
 from phenocli.models.lean import band_nms, lean_of_mask
 from phenocli.models.weights import sha256_file
 from phenocli.stages.detect import load_model, weights_path
@@ -86,21 +86,10 @@ def candidate_coverage(truths: list[np.ndarray], candidates: list[np.ndarray], f
 
 
 def raw_candidates(model, images: list[np.ndarray], floor: float = 0.05) -> list[np.ndarray]:
-    """The detector's boxes with its final NMS off (band IoU / box IoU threshold above 1) and its score
-    threshold lowered to ``floor``: N×5 (x1 y1 x2 y2 score) per image. The model's settings are restored."""
-    heads = model.roi_heads
-    saved = (heads.score_thresh, heads.nms_thresh, heads.detections_per_img, getattr(heads, "band_thresh", None))
-    heads.score_thresh, heads.detections_per_img = floor, 1000
-    if isinstance(heads, LeanRoIHeads):
-        heads.band_thresh = 1.01      # lean boxes that nearly coincide are still merged at the model's box IoU
-    else:
-        heads.nms_thresh = 1.01
-    try:
+    """The detector's raw candidates (:func:`phenocli.models.detector.final_nms_off`) scoring at least
+    ``floor``: N×5 (x1 y1 x2 y2 score) per image."""
+    with final_nms_off(model, floor):
         return [np.asarray(detect(model, img), np.float64).reshape(-1, 5) for img in images]
-    finally:
-        heads.score_thresh, heads.nms_thresh, heads.detections_per_img = saved[:3]
-        if saved[3] is not None:
-            heads.band_thresh = saved[3]
 
 
 def main() -> int:

@@ -32,7 +32,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from detector_crowding import band_ceiling, truth_frames  # noqa: E402
 
 from phenocli.metrics import match_boxes, precision_recall_f1  # noqa: E402
-from phenocli.models.detector import LeanRoIHeads, mirrored_pass, one_pass  # noqa: E402
+from phenocli.models.detector import LeanRoIHeads, final_nms_off, mirrored_pass, one_pass  # noqa: E402
 from phenocli.models import tta  # noqa: E402
 from phenocli.models.lean import band_nms  # noqa: E402
 from phenocli.models.weights import load_weights, save_weights  # noqa: E402
@@ -45,16 +45,11 @@ THRESHOLDS = (0.2, 0.25, 0.3, 0.35, 0.4, 0.5)
 def raw_boxes(model, frames, mirror: bool) -> list[tuple]:
     """(pass, mirrored pass or None, true boxes) per frame, band NMS off, score floor tta.SCORE_FLOOR;
     a pass is (boxes, scores, leans), the mirrored one already mapped back to the image."""
-    heads = model.roi_heads
-    saved = heads.band_thresh, heads.score_thresh, heads.detections_per_img
-    heads.band_thresh, heads.score_thresh, heads.detections_per_img = 1.0, tta.SCORE_FLOOR, 1000
     out = []
-    try:
+    with final_nms_off(model, tta.SCORE_FLOOR):
         for path, truth, _, _ in frames:
             img = cv2.imread(str(path), cv2.IMREAD_COLOR)
             out.append((one_pass(model, img), mirrored_pass(model, img) if mirror else None, truth))
-    finally:
-        heads.band_thresh, heads.score_thresh, heads.detections_per_img = saved
     return out
 
 

@@ -43,10 +43,10 @@ HEAD_CHANNELS = 1280
 BN_EPS = 1e-3            # TensorFlow's batch-norm epsilon, which the weights were trained with
 BN_MOMENTUM = 0.01       # TensorFlow's 0.99 decay in PyTorch's convention
 
-#: channels of forward_features' '0', '1', '2' (strides 8, 16, 32)
-FEATURE_CHANNELS = (40, 112, 320)
 #: stride -> channels of every level forward_levels returns
 LEVEL_CHANNELS = OrderedDict([(2, 16), (4, 24), (8, 40), (16, 112), (32, 320)])
+#: channels of forward_features' default '0', '1', '2' (strides 8, 16, 32)
+FEATURE_CHANNELS = tuple(LEVEL_CHANNELS[s] for s in (8, 16, 32))
 
 WEIGHTS_FILE = "efficientnet-lite0-57934424.pth"
 

@@ -10,6 +10,8 @@ from __future__ import annotations
 
 import copy
 from collections import OrderedDict
+from collections.abc import Iterator
+from contextlib import contextmanager
 
 import numpy as np
 import torch
@@ -251,6 +253,28 @@ def final_nms(model: nn.Module, boxes: np.ndarray, scores: np.ndarray, leans: np
         return np.zeros(0, np.int64)
     return box_ops.nms(torch.from_numpy(boxes).float(), torch.from_numpy(scores).float(),
                        float(heads.nms_thresh)).numpy()
+
+
+@contextmanager
+def final_nms_off(model: nn.Module, score_floor: float) -> Iterator[None]:
+    """Within the block the model returns its raw candidates: every box scoring at least
+    ``score_floor``, up to 1000 per image, its final NMS off (band NMS for a lean-class detector,
+    whose boxes of one lean that nearly coincide are still merged; box NMS otherwise). The model's
+    own settings are restored on leaving, also after an error. For tuning and diagnostics."""
+    heads = model.roi_heads
+    lean = isinstance(heads, LeanRoIHeads)
+    saved = (heads.score_thresh, heads.nms_thresh, heads.detections_per_img, heads.band_thresh if lean else None)
+    heads.score_thresh, heads.detections_per_img = float(score_floor), 1000
+    if lean:
+        heads.band_thresh = 1.0      # band IoU never exceeds 1
+    else:
+        heads.nms_thresh = 1.01
+    try:
+        yield
+    finally:
+        heads.score_thresh, heads.nms_thresh, heads.detections_per_img = saved[:3]
+        if lean:
+            heads.band_thresh = saved[3]
 
 
 def mirrored_pass(model: nn.Module, img: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

@@ -17,7 +17,7 @@ from torchvision.models.detection.faster_rcnn import FastRCNNPredictor, TwoMLPHe
 from torchvision.models.detection.mask_rcnn import MaskRCNNHeads, MaskRCNNPredictor
 from torchvision.ops import MultiScaleRoIAlign
 
-from .backbone import FEATURE_CHANNELS, build_backbone
+from .backbone import build_backbone
 from .detector import BackboneWithFPN, _device, resolve_config, to_tensor, transform_and_rpn_kwargs
 
 MASKRCNN_DEFAULTS: dict = {
@@ -48,7 +48,7 @@ def build_stem_maskrcnn(config: dict | None = None, pretrained_backbone: bool = 
     body = build_backbone(pretrained=pretrained_backbone, frozen_bn=bool(c["frozen_bn"]),
                           frozen_blocks=int(c["frozen_blocks"]))
     backbone = BackboneWithFPN(body, int(c["fpn_channels"]))
-    n_levels = len(FEATURE_CHANNELS) + 1
+    n_levels = len(backbone.strides) + 1
     sizes = tuple(tuple(int(s) for s in level) for level in c["anchor_sizes"])
     if len(sizes) != n_levels:
         raise ValueError(f"anchor_sizes needs one entry per FPN level ({n_levels}), got {len(sizes)}")
