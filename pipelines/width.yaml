@@ -21,3 +21,4 @@ stages:
       max_axis_angle_deg: 30   # drop ellipse minor axes steeper than this from horizontal
   - count:
       merge_tol_m: 0.03        # views of one stalk in overlapping frames agree this closely along the row
+      same_frame_tol_m: 0.008  # two boxes of one frame closer than this along the row (and 2 cm in depth) are one stalk

@@ -5,7 +5,7 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from phenocli.stages.count import count, covered_length, merge_views
+from phenocli.stages.count import count, covered_length, merge_views, same_frame_duplicates
 
 FX, CX, W, B = 1000.0, 639.5, 1280, 0.06
 DEPTH = 0.7
@@ -68,6 +68,41 @@ def test_one_frame_never_merges_two_of_its_own_stalks():
     tracks, label = merge_views(obs, 0.03, 0.08)
     assert len(tracks) == 2
     assert label[0] != label[1]
+
+
+def test_a_stalk_boxed_twice_in_one_frame_counts_once():
+    rng = np.random.default_rng(4)
+    stalk_x = np.arange(0.05, 2.0, 0.08)  # 8 cm apart: never closer than the same-frame tolerance
+    frame_pos = np.arange(0.45, 1.6, 0.25)
+    stalks = observe(stalk_x, frame_pos, rng, jitter=0.002)
+    # every third view gets a second, lower-scoring, unmeasured box a few mm to the side, as the
+    # detector gives beside a nearer stalk
+    extra = stalks.iloc[::3].assign(x_m=lambda d: d["x_m"] + 0.005, depth_m=lambda d: d["depth_m"] + 0.004,
+                                    score=0.85, status="occluded_at_height", width_mm=np.nan)
+    frames = pd.DataFrame({"frame": [f"f{k}" for k in range(len(frame_pos))], "image_width": W, "position_m": frame_pos})
+    both = pd.concat([stalks, extra], ignore_index=True)
+    merged = count(both, frames, None, FX, CX, B, {})
+    assert len(merged["row_stalks"]) == len(count(stalks, frames, None, FX, CX, B, {})["row_stalks"])
+    assert merged["frames"]["n_duplicates"].sum() == len(extra)
+    assert (merged["frames"]["n_stalks"].to_numpy() == stalks["frame"].value_counts()[merged["frames"]["frame"]].to_numpy()).all()
+    assert merged["row_stalks"]["width_mm"].eq(15.0).all()  # the measured box of each pair is the one kept
+    # with the merge switched off, each second box that no other frame's view can absorb adds a stalk
+    off = count(both, frames, None, FX, CX, B, {"same_frame_tol_m": 0})
+    assert len(off["row_stalks"]) > len(merged["row_stalks"])
+    assert off["frames"]["n_duplicates"].sum() == 0
+
+
+def test_same_frame_duplicates_keeps_measured_then_best_scoring_box():
+    s = pd.DataFrame({"frame": ["a", "a", "a", "b", "a"], "x_m": [0.100, 0.104, 0.115, 0.101, 0.300],
+                      "depth_m": [0.70, 0.70, 0.70, 0.70, 0.70], "score": [0.95, 0.90, 0.99, 0.80, 0.90],
+                      "status": ["occluded_at_height", "ok", "ok", "ok", "ok"]})
+    dup = same_frame_duplicates(s, 0.008, 0.02)
+    # row 1 (measured) beats row 0 (higher score, unmeasured); row 2 is 11 mm from row 1: a neighbour;
+    # a box of another frame and a far box are never touched
+    assert list(dup) == [True, False, False, False, False]
+    assert same_frame_duplicates(s, 0.0, 0.02).sum() == 0
+    deeper = s.assign(depth_m=[0.70, 0.725, 0.70, 0.70, 0.70])  # 2.5 cm apart in depth: two stalks
+    assert not same_frame_duplicates(deeper, 0.008, 0.02)[:2].any()
 
 
 def test_covered_length_unions_overlaps():

@@ -16,12 +16,14 @@ import pandas as pd
 DEFAULTS = {
     "merge_tol_m": 0.03,        # two views of one stalk agree this closely along the row (metres)
     "merge_depth_tol_m": 0.08,  # ... and in depth (metres)
+    "same_frame_tol_m": 0.008,  # two boxes of one frame this close along the row (metres) ...
+    "same_frame_depth_tol_m": 0.02,  # ... and in depth are one stalk boxed twice; 0 keeps every box
     "min_score": 0.0,           # ignore detections scoring below this
     "row_depth_tol_m": 0.2,     # count stalks within this of the row's median depth: not the rows behind
     "camera_looks": "left",     # side of the direction of travel the camera faces: left = image x grows with position_m
 }
 
-FRAME_COLUMNS = ["frame", "position_m", "n_stalks", "depth_m", "footprint_m", "stalks_per_m",
+FRAME_COLUMNS = ["frame", "position_m", "n_stalks", "n_duplicates", "depth_m", "footprint_m", "stalks_per_m",
                  "start_m", "end_m"]
 PLOT_COLUMNS = ["plot_id", "start_m", "end_m", "covered_from_m", "covered_to_m", "length_m", "stalks", "stalks_per_m", "n_measured",
                 "width_mm_mean", "width_mm_median", "width_mm_std"]
@@ -34,6 +36,9 @@ def validate_params(p: dict) -> list[str]:
         errs.append("merge_tol_m must be > 0")
     if not float(p.get("merge_depth_tol_m", 0)) > 0:
         errs.append("merge_depth_tol_m must be > 0")
+    for key in ("same_frame_tol_m", "same_frame_depth_tol_m"):
+        if not float(p.get(key, 0)) >= 0:
+            errs.append(f"{key} must be >= 0")
     if not float(p.get("row_depth_tol_m", 0)) > 0:
         errs.append("row_depth_tol_m must be > 0")
     if p.get("camera_looks") not in ("left", "right"):
@@ -59,14 +64,40 @@ def along_row_sign(camera_looks: str) -> float:
     return 1.0 if camera_looks == "left" else -1.0
 
 
+def same_frame_duplicates(stalks: pd.DataFrame, tol_m: float, depth_tol_m: float) -> np.ndarray:
+    """Boolean per row of ``stalks`` (frame, x_m, depth_m, score, status): True for a second box on a stalk.
+
+    Two stalks at one depth stand at least a diameter apart, so boxes of one frame whose stereo
+    positions agree within ``tol_m`` along the row and ``depth_tol_m`` in depth (metres) are one stalk
+    boxed twice, as a detector does beside a nearer stalk. The box kept is a measured one (status ok)
+    before an unmeasured one, then the higher scoring. Either tolerance 0 marks nothing.
+    """
+    dup = np.zeros(len(stalks), bool)
+    if tol_m <= 0 or depth_tol_m <= 0 or len(stalks) == 0:
+        return dup
+    measured = (stalks["status"] == "ok").to_numpy() if "status" in stalks else np.zeros(len(stalks), bool)
+    score = stalks["score"].fillna(1.0).to_numpy()
+    xs, zs = stalks["x_m"].to_numpy(), stalks["depth_m"].to_numpy()
+    for idx in stalks.groupby("frame", sort=False).indices.values():
+        kept: list[int] = []
+        for i in sorted(idx, key=lambda i: (not measured[i], -score[i])):
+            if any(abs(xs[i] - xs[k]) <= tol_m and abs(zs[i] - zs[k]) <= depth_tol_m for k in kept):
+                dup[i] = True
+            else:
+                kept.append(i)
+    return dup
+
+
 def frame_table(stalks: pd.DataFrame, frames: pd.DataFrame, fx: float, cx: float, baseline_m: float,
-                row_depth_m: float, sign: float = 1.0) -> pd.DataFrame:
+                row_depth_m: float, sign: float = 1.0, duplicates: pd.DataFrame | None = None) -> pd.DataFrame:
     """Per-frame counts. ``frames`` has frame, image_width, position_m (NaN when unknown).
 
     footprint_m is the width of row the frame sees at the stalks' median depth in that frame (or at the
     row's median depth when the frame has none). start_m/end_m place on the row, when the position is
     known, the part seen in stereo: the left image's first f·B/Z columns have no match in the right one.
+    n_duplicates counts the frame's rows of ``duplicates`` (boxes dropped as a second box on a stalk).
     """
+    n_dup = duplicates["frame"].value_counts() if duplicates is not None else pd.Series(dtype=int)
     out = []
     for fr in frames.itertuples(index=False):
         s = stalks[stalks["frame"] == fr.frame]
@@ -77,7 +108,8 @@ def frame_table(stalks: pd.DataFrame, frames: pd.DataFrame, fx: float, cx: float
         pos = fr.position_m
         a, b = sorted((pos + sign * left, pos + sign * right)) if math.isfinite(pos) else (math.nan, math.nan)
         out.append({
-            "frame": fr.frame, "position_m": pos, "n_stalks": len(s), "depth_m": z, "footprint_m": foot,
+            "frame": fr.frame, "position_m": pos, "n_stalks": len(s), "n_duplicates": int(n_dup.get(fr.frame, 0)),
+            "depth_m": z, "footprint_m": foot,
             "stalks_per_m": len(s) / foot if foot and math.isfinite(foot) else math.nan,
             "start_m": a, "end_m": b,
         })
@@ -181,9 +213,11 @@ def count(stalks: pd.DataFrame, frames: pd.DataFrame, plots: pd.DataFrame | None
     row_depth = row_depth_m(s["depth_m"].to_numpy(), p["row_depth_tol_m"])
     # the row in front of the camera; stalks of the rows behind, or with a wrong depth, are not counted
     s = s[(s["depth_m"] - row_depth).abs() <= p["row_depth_tol_m"]]
+    dup = same_frame_duplicates(s, float(p["same_frame_tol_m"]), float(p["same_frame_depth_tol_m"]))
+    s, dropped = s[~dup], s[dup]
     row_depth = float(np.median(s["depth_m"])) if len(s) else math.nan
     sign = along_row_sign(p["camera_looks"])
-    ft = frame_table(s, frames, fx, cx, baseline_m, row_depth, sign)
+    ft = frame_table(s, frames, fx, cx, baseline_m, row_depth, sign, dropped)
     result = {"frames": ft}
     positioned = frames[frames["position_m"].notna()]
     if len(positioned) == 0 or not math.isfinite(row_depth):
