@@ -7,6 +7,7 @@ true stalk positions.
 from pathlib import Path
 
 import pandas as pd
+import pytest
 from typer.testing import CliRunner
 
 from phenocli.cli import app
@@ -68,12 +69,21 @@ def test_paper_formula_reads_wider_off_axis(tmp_path):
     assert len(far) >= 3 and far["error_mm"].mean() > 0.5
 
 
-def test_count_without_widths_gives_the_same_row_count(tmp_path):
+@pytest.mark.parametrize("same_frame_merge", [True, False])
+def test_count_without_widths_gives_the_same_row_count(tmp_path, same_frame_merge):
+    extra = [] if same_frame_merge else ["--set", "count.same_frame_tol_m=0"]
     r = CliRunner().invoke(app, ["count", str(EXAMPLE), "--detections", str(EXAMPLE / "truth" / "coco.json"),
-                                 "--out", str(tmp_path / "c"), "-q"])
+                                 "--out", str(tmp_path / "c"), "-q", *extra])
     assert r.exit_code == 0, r.output
     stalks = pd.read_csv(tmp_path / "c" / "stalks.csv")
     assert set(stalks["status"]) <= {"not_measured", "no_disparity", "outside_stereo"}
     ce = count_errors(pd.read_csv(tmp_path / "c" / "plots.csv", dtype={"plot_id": str}),
                       pd.read_csv(EXAMPLE / "truth" / "row.csv"))
-    assert abs(ce["stalks"].sum() - ce["true_stalks"].sum()) <= 0.03 * ce["true_stalks"].sum()
+    err = abs(ce["stalks"].sum() - ce["true_stalks"].sum())
+    if same_frame_merge:
+        # true boxes have no duplicates; the merge can only join stalks that touch, one behind the
+        # other: the row has two such pairs (stalks 35/36, 0.5 mm apart along the row and 22 mm in
+        # depth, and 43/44, 2.7 mm and 15 mm), and one of them is lost to the count
+        assert err <= 1
+    else:
+        assert err <= 0.03 * ce["true_stalks"].sum()
