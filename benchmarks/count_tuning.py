@@ -7,7 +7,8 @@ Each run folder (from `phenocli width` or `benchmarks/sorghum_learned.py`) is pa
 generated scene it ran on, in order. The count stage is rerun on the run's stalks.csv for every
 pair of same-frame tolerances (count.same_frame_tol_m, count.same_frame_depth_tol_m; the other
 count settings stay at their defaults) and the row's stalks per metre is compared with the truth.
-Prints, per setting, how many rows come within 5 %, the mean and the mean absolute error (%).
+Prints, per setting, how many rows come within 5 %, the mean and the mean absolute error (%), and
+the pooled error: all rows' counted stalks against all their true ones.
 Nothing is detected again, so a sweep over 20 rows takes seconds.
 """
 
@@ -30,6 +31,13 @@ from phenocli.stages.width import COLUMNS
 
 def row_error_pct(run: Path, scene: Path, params: dict) -> float:
     """Row stalks-per-metre error (%) of the count stage rerun with ``params`` on ``run``'s stalks."""
+    counted, true = row_stalks(run, scene, params)
+    return 100.0 * (counted - true) / true
+
+
+def row_stalks(run: Path, scene: Path, params: dict) -> tuple[int, int]:
+    """(stalks counted, true stalks) on the covered row when the count stage is rerun with ``params``;
+    both over the same covered length, so their ratio is that of stalks per metre."""
     stalks = pd.read_csv(run / "stalks.csv", dtype={"frame": str, "status": str}, keep_default_na=False, na_values=[""])
     numeric = [c for c in COLUMNS if c not in ("frame", "status")]
     stalks[numeric] = stalks[numeric].apply(pd.to_numeric, errors="coerce").astype(float)
@@ -41,7 +49,7 @@ def row_error_pct(run: Path, scene: Path, params: dict) -> float:
     plots = read_plots(disc.plots_csv) if disc.plots_csv else None
     res = count(stalks, frames, plots, calib.fx, calib.cx, calib.baseline_m, params)
     ce = count_errors(res["plots"], pd.read_csv(scene / "truth" / "row.csv"))
-    return 100.0 * (ce["stalks"].sum() - ce["true_stalks"].sum()) / ce["true_stalks"].sum()
+    return int(ce["stalks"].sum()), int(ce["true_stalks"].sum())
 
 
 def main() -> int:
@@ -54,13 +62,15 @@ def main() -> int:
     if len(args.runs) != len(args.scenes):
         ap.error(f"{len(args.runs)} run folders but {len(args.scenes)} scenes: give one scene per run")
     print(f"{len(args.runs)} rows; row stalks/m error against the truth when recounted with")
-    print(f"{'same_frame_tol_m':>17} {'depth_tol_m':>12} {'within 5 %':>11} {'mean':>8} {'mean |e|':>9}  per row (%)")
+    print(f"{'same_frame_tol_m':>17} {'depth_tol_m':>12} {'within 5 %':>11} {'mean':>8} {'mean |e|':>9} {'pooled':>7}  per row (%)")
     for tol in args.tol:
         for dtol in (args.depth_tol if tol > 0 else [0.0]):
             params = {"same_frame_tol_m": tol, "same_frame_depth_tol_m": dtol}
-            e = np.array([row_error_pct(r, s, params) for r, s in zip(args.runs, args.scenes)])
+            n = np.array([row_stalks(r, s, params) for r, s in zip(args.runs, args.scenes)], float)
+            e = 100.0 * (n[:, 0] - n[:, 1]) / n[:, 1]
+            pooled = 100.0 * (n[:, 0].sum() - n[:, 1].sum()) / n[:, 1].sum()
             print(f"{tol:>17.3f} {dtol:>12.3f} {int((np.abs(e) <= 5).sum()):>5} of {len(e):<3} {e.mean():>+8.1f} "
-                  f"{np.abs(e).mean():>9.1f}  {' '.join(f'{v:+.0f}' for v in e)}")
+                  f"{np.abs(e).mean():>9.1f} {pooled:>+7.1f}  {' '.join(f'{v:+.0f}' for v in e)}")
     return 0
 
 
