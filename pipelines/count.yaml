@@ -15,5 +15,5 @@ stages:
       measure_width: false     # locate only: counting needs depth and position, not width
   - count:
       merge_tol_m: 0.03        # views of one stalk in overlapping frames agree this closely along the row
-      same_frame_tol_m: 0.008  # two boxes of one frame closer than this along the row (and 2 cm in depth) are one stalk
       merge_depth_tol_m: 0.08  # ... and in depth
+      same_frame_tol_m: 0.008  # two boxes of one frame closer than this along the row (and 2 cm in depth) are one stalk

@@ -67,10 +67,13 @@ def along_row_sign(camera_looks: str) -> float:
 def same_frame_duplicates(stalks: pd.DataFrame, tol_m: float, depth_tol_m: float) -> np.ndarray:
     """Boolean per row of ``stalks`` (frame, x_m, depth_m, score, status): True for a second box on a stalk.
 
-    Two stalks at one depth stand at least a diameter apart, so boxes of one frame whose stereo
-    positions agree within ``tol_m`` along the row and ``depth_tol_m`` in depth (metres) are one stalk
-    boxed twice, as a detector does beside a nearer stalk. The box kept is a measured one (status ok)
-    before an unmeasured one, then the higher scoring. Either tolerance 0 marks nothing.
+    Boxes of one frame whose stereo positions agree within ``tol_m`` along the row and
+    ``depth_tol_m`` in depth (metres) are taken as one stalk boxed twice, as a detector does beside a
+    nearer stalk: two stalks side by side stand a diameter apart. Two that touch one behind the other
+    can come as close, so the tolerances trade removed duplicates against joined real stalks; the
+    defaults were picked on rows of their own (benchmarks/count_tuning.py). The box kept is a
+    measured one (status ok) before an unmeasured one, then the higher scoring. Either tolerance 0
+    marks nothing.
     """
     dup = np.zeros(len(stalks), bool)
     if tol_m <= 0 or depth_tol_m <= 0 or len(stalks) == 0:
