@@ -18,38 +18,42 @@ import argparse
 import sys
 from pathlib import Path
 
-import cv2
 import numpy as np
 import pandas as pd
 
 from phenocli.calibration import load_calibration
 from phenocli.evaluate import count_errors
 from phenocli.inputs import discover, read_frame_positions, read_plots
+from phenocli.reports import read_stalks_csv
+from phenocli.runner import image_size
 from phenocli.stages.count import count
-from phenocli.stages.width import COLUMNS
+
+
+def load_run(run: Path, scene: Path) -> dict:
+    """What the count stage needs from a finished run and its scene, and the row's truth, read once."""
+    disc, calib = discover(scene), load_calibration(scene / "calibration")
+    frames = pd.DataFrame({"frame": pd.read_csv(run / "frames.csv", dtype={"frame": str})["frame"],
+                           "image_width": image_size(calib, disc.frames)[1]})
+    frames["position_m"] = frames["frame"].map(read_frame_positions(disc.frames_csv)).astype(float)
+    return {"stalks": read_stalks_csv(run / "stalks.csv"), "frames": frames, "calib": calib,
+            "plots": read_plots(disc.plots_csv) if disc.plots_csv else None,
+            "truth": pd.read_csv(scene / "truth" / "row.csv")}
+
+
+def recount(loaded: dict, params: dict) -> tuple[int, int]:
+    """(stalks counted, true stalks) on the covered row when the count stage reruns with ``params``
+    on a :func:`load_run` result; both over the same covered length, so their ratio is that of
+    stalks per metre."""
+    c = loaded["calib"]
+    res = count(loaded["stalks"], loaded["frames"], loaded["plots"], c.fx, c.cx, c.baseline_m, params)
+    ce = count_errors(res["plots"], loaded["truth"])
+    return int(ce["stalks"].sum()), int(ce["true_stalks"].sum())
 
 
 def row_error_pct(run: Path, scene: Path, params: dict) -> float:
     """Row stalks-per-metre error (%) of the count stage rerun with ``params`` on ``run``'s stalks."""
-    counted, true = row_stalks(run, scene, params)
+    counted, true = recount(load_run(run, scene), params)
     return 100.0 * (counted - true) / true
-
-
-def row_stalks(run: Path, scene: Path, params: dict) -> tuple[int, int]:
-    """(stalks counted, true stalks) on the covered row when the count stage is rerun with ``params``;
-    both over the same covered length, so their ratio is that of stalks per metre."""
-    stalks = pd.read_csv(run / "stalks.csv", dtype={"frame": str, "status": str}, keep_default_na=False, na_values=[""])
-    numeric = [c for c in COLUMNS if c not in ("frame", "status")]
-    stalks[numeric] = stalks[numeric].apply(pd.to_numeric, errors="coerce").astype(float)
-    done = pd.read_csv(run / "frames.csv", dtype={"frame": str})["frame"]
-    disc, calib = discover(scene), load_calibration(scene / "calibration")
-    width = calib.image_size[0] if calib.image_size else cv2.imread(str(disc.frames[0].left), cv2.IMREAD_GRAYSCALE).shape[1]
-    frames = pd.DataFrame({"frame": done, "image_width": width})
-    frames["position_m"] = frames["frame"].map(read_frame_positions(disc.frames_csv)).astype(float)
-    plots = read_plots(disc.plots_csv) if disc.plots_csv else None
-    res = count(stalks, frames, plots, calib.fx, calib.cx, calib.baseline_m, params)
-    ce = count_errors(res["plots"], pd.read_csv(scene / "truth" / "row.csv"))
-    return int(ce["stalks"].sum()), int(ce["true_stalks"].sum())
 
 
 def main() -> int:
@@ -61,12 +65,13 @@ def main() -> int:
     args = ap.parse_args()
     if len(args.runs) != len(args.scenes):
         ap.error(f"{len(args.runs)} run folders but {len(args.scenes)} scenes: give one scene per run")
+    loaded = [load_run(r, s) for r, s in zip(args.runs, args.scenes)]
     print(f"{len(args.runs)} rows; row stalks/m error against the truth when recounted with")
     print(f"{'same_frame_tol_m':>17} {'depth_tol_m':>12} {'within 5 %':>11} {'mean':>8} {'mean |e|':>9} {'pooled':>7}  per row (%)")
     for tol in args.tol:
         for dtol in (args.depth_tol if tol > 0 else [0.0]):
             params = {"same_frame_tol_m": tol, "same_frame_depth_tol_m": dtol}
-            n = np.array([row_stalks(r, s, params) for r, s in zip(args.runs, args.scenes)], float)
+            n = np.array([recount(run, params) for run in loaded], float)
             e = 100.0 * (n[:, 0] - n[:, 1]) / n[:, 1]
             pooled = 100.0 * (n[:, 0].sum() - n[:, 1].sum()) / n[:, 1].sum()
             print(f"{tol:>17.3f} {dtol:>12.3f} {int((np.abs(e) <= 5).sum()):>5} of {len(e):<3} {e.mean():>+8.1f} "

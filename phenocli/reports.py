@@ -19,6 +19,21 @@ def atomic_write_csv(table: pd.DataFrame, path: Path) -> None:
     atomic_write_bytes(path, table.to_csv(index=False, float_format="%.6g").encode())
 
 
+def read_stalks_csv(path: Path) -> pd.DataFrame:
+    """A stalks table (one frame's OUT/stalks/NAME.csv or a run's OUT/stalks.csv), typed by :func:`typed_stalks`."""
+    return typed_stalks(pd.read_csv(path, dtype={"frame": str, "status": str}, keep_default_na=False, na_values=[""]))
+
+
+def typed_stalks(table: pd.DataFrame) -> pd.DataFrame:
+    """``table`` with the stalks columns in order: frame and status as text, every other column float
+    (NaN where empty), so an empty table or one read from CSV compares and counts like a fresh one."""
+    from .stages.width import COLUMNS
+    table = table[COLUMNS].copy()
+    numeric = [c for c in COLUMNS if c not in ("frame", "status")]
+    table[numeric] = table[numeric].apply(pd.to_numeric, errors="coerce").astype(float)
+    return table
+
+
 def atomic_write_json(obj, path: Path) -> None:
     atomic_write_bytes(path, (json.dumps(obj, indent=2, sort_keys=False, default=str) + "\n").encode())
 

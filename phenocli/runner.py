@@ -25,7 +25,8 @@ from .detections import Detection, load_detections, read_frame_detections, write
 from .errors import FrameError, PhenoError
 from .inputs import Discovery, Frame, discover, read_frame_positions, read_plots
 from .pipeline import Pipeline
-from .reports import atomic_write_csv, atomic_write_json, provenance, sha256_file, sha256_listing
+from .reports import (atomic_write_csv, atomic_write_json, provenance, read_stalks_csv, sha256_file, sha256_listing,
+                      typed_stalks)
 from .stages import count as count_stage
 from .stages import detect as detect_stage
 from .stages import disparity as disparity_stage
@@ -77,6 +78,18 @@ def read_image(path: Path) -> np.ndarray:
     elif img.shape[2] == 4:
         img = cv2.cvtColor(img, cv2.COLOR_BGRA2BGR)
     return img
+
+
+def image_size(calib: StereoCalibration, frames: list[Frame]) -> tuple[int, int]:
+    """(height, width) in pixels of the frames: the calibration's, else the first readable left
+    image's; (0, 0) when neither is known."""
+    if calib.image_size is not None:
+        return calib.image_size[1], calib.image_size[0]
+    for frame in frames:
+        img = cv2.imread(str(frame.left), cv2.IMREAD_GRAYSCALE)
+        if img is not None:
+            return img.shape[:2]
+    return 0, 0
 
 
 def load_pair(frame: Frame, calib: StereoCalibration) -> tuple[np.ndarray, np.ndarray]:
@@ -318,13 +331,11 @@ class Run:
         for frame in self.disc.frames:
             p = self._stalks_out(frame)
             if frame.name not in failed and p.exists():
-                t = pd.read_csv(p, dtype={"frame": str, "status": str}, keep_default_na=False, na_values=[""])
+                t = read_stalks_csv(p)
                 if len(t):  # a frame without detections has a header only
                     tables.append(t)
-        stalks = pd.concat(tables, ignore_index=True) if tables else pd.DataFrame(columns=width_stage.COLUMNS)
-        stalks = stalks[width_stage.COLUMNS]
-        numeric = [c for c in width_stage.COLUMNS if c not in ("frame", "status")]
-        stalks[numeric] = stalks[numeric].apply(pd.to_numeric, errors="coerce").astype(float)
+        stalks = typed_stalks(pd.concat(tables, ignore_index=True) if tables
+                              else pd.DataFrame(columns=width_stage.COLUMNS))
         atomic_write_csv(stalks, self.out / "stalks.csv")
         self.result.outputs.append(self.out / "stalks.csv")
         params = self.pipeline.params("count")
@@ -361,13 +372,7 @@ class Run:
         self.result.outputs.append(self.out / "detections.json")
 
     def _image_size(self) -> tuple[int, int]:
-        if self.calib.image_size is not None:
-            return self.calib.image_size[1], self.calib.image_size[0]
-        for frame in self.disc.frames:
-            img = cv2.imread(str(frame.left), cv2.IMREAD_GRAYSCALE)
-            if img is not None:
-                return img.shape[:2]
-        return 0, 0
+        return image_size(self.calib, self.disc.frames)
 
     def execute(self) -> RunResult:
         self.out.mkdir(parents=True, exist_ok=True)

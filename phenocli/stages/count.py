@@ -92,15 +92,15 @@ def same_frame_duplicates(stalks: pd.DataFrame, tol_m: float, depth_tol_m: float
 
 
 def frame_table(stalks: pd.DataFrame, frames: pd.DataFrame, fx: float, cx: float, baseline_m: float,
-                row_depth_m: float, sign: float = 1.0, duplicates: pd.DataFrame | None = None) -> pd.DataFrame:
+                row_depth_m: float, sign: float = 1.0, n_duplicates: dict | None = None) -> pd.DataFrame:
     """Per-frame counts. ``frames`` has frame, image_width, position_m (NaN when unknown).
 
     footprint_m is the width of row the frame sees at the stalks' median depth in that frame (or at the
     row's median depth when the frame has none). start_m/end_m place on the row, when the position is
     known, the part seen in stereo: the left image's first f·B/Z columns have no match in the right one.
-    n_duplicates counts the frame's rows of ``duplicates`` (boxes dropped as a second box on a stalk).
+    n_duplicates (frame -> boxes dropped as a second box on a stalk) fills the column of that name.
     """
-    n_dup = duplicates["frame"].value_counts() if duplicates is not None else pd.Series(dtype=int)
+    n_dup = n_duplicates or {}
     out = []
     for fr in frames.itertuples(index=False):
         s = stalks[stalks["frame"] == fr.frame]
@@ -217,10 +217,11 @@ def count(stalks: pd.DataFrame, frames: pd.DataFrame, plots: pd.DataFrame | None
     # the row in front of the camera; stalks of the rows behind, or with a wrong depth, are not counted
     s = s[(s["depth_m"] - row_depth).abs() <= p["row_depth_tol_m"]]
     dup = same_frame_duplicates(s, float(p["same_frame_tol_m"]), float(p["same_frame_depth_tol_m"]))
-    s, dropped = s[~dup], s[dup]
+    n_dup = s.loc[dup, "frame"].value_counts().to_dict()
+    s = s[~dup]
     row_depth = float(np.median(s["depth_m"])) if len(s) else math.nan
     sign = along_row_sign(p["camera_looks"])
-    ft = frame_table(s, frames, fx, cx, baseline_m, row_depth, sign, dropped)
+    ft = frame_table(s, frames, fx, cx, baseline_m, row_depth, sign, n_dup)
     result = {"frames": ft}
     positioned = frames[frames["position_m"].notna()]
     if len(positioned) == 0 or not math.isfinite(row_depth):
