@@ -7,7 +7,9 @@ Stalks that lean and cross have boxes that overlap: a final NMS at IoU t removes
 boxes overlapping by more than t, however good the detector. The first table runs the *true*
 boxes through NMS (larger visible area first) and prints the recall that survives: the ceiling
 for any box detector at that threshold; beside it the same for band NMS (phenocli.models.lean),
-with each true box's lean read from its true mask. The second runs the detector at each
+with each true box's lean read from its true mask. A line after it does the same for an NMS on
+the stalks' true centre lines (:func:`axis_nms`): how exactly a detector that predicted each
+stalk's axis, not its box, would have to place it. The second runs the detector at each
 threshold (box NMS for a one-class detector, band NMS for a lean-class one) and internal image
 size and prints P/R/F1 at IoU 0.5, so the gap to the ceiling is visible. Before it, a line runs the
 detector with its final NMS off and prints, per score floor, the fraction of true boxes that some
@@ -70,6 +72,63 @@ def band_ceiling(frames, threshold: float, fraction: float) -> float:
     return kept / max(sum(len(b) for _, b, _, _ in frames), 1)
 
 
+def centre_line(mask: np.ndarray) -> tuple[float, float, float]:
+    """(slope, intercept, thickness) of a stalk's centre line from its bool mask: the least-squares
+    line x = slope·y + intercept (px) through the mean column of each mask row, and the mean
+    number of mask pixels per row (px). (0, x, n) for a mask of one row; NaNs for an empty one."""
+    ys, xs = np.nonzero(mask)
+    if xs.size == 0:
+        return float("nan"), float("nan"), float("nan")
+    rows, inv = np.unique(ys, return_inverse=True)
+    centres = np.bincount(inv, weights=xs) / np.bincount(inv)
+    thickness = xs.size / rows.size
+    if rows.size < 2:
+        return 0.0, float(centres[0]), float(thickness)
+    slope, intercept = np.polyfit(rows.astype(np.float64), centres, 1)
+    return float(slope), float(intercept), float(thickness)
+
+
+def true_centre_lines(scene: Path) -> list[np.ndarray]:
+    """Per frame of a synth scene, N×3 (slope, intercept, thickness) of each true stalk's centre
+    line (:func:`centre_line`), in the order of :func:`truth_frames`' boxes."""
+    coco = json.loads((scene / "truth" / "coco.json").read_text())
+    by_image: dict[int, list[dict]] = {}
+    for a in coco["annotations"]:
+        by_image.setdefault(a["image_id"], []).append(a)
+    return [np.array([centre_line(rasterize_polygons(a["segmentation"], im["height"], im["width"]))
+                      for a in by_image.get(im["id"], [])], np.float64).reshape(-1, 3)
+            for im in coco["images"]]
+
+
+def axis_nms(boxes: np.ndarray, lines: np.ndarray, scores: np.ndarray, distance: float) -> np.ndarray:
+    """Indices kept, best score first, by a greedy NMS on stalk centre lines instead of boxes: a box
+    is a duplicate of a kept one when their vertical extents overlap by at least half the shorter
+    one and, over that overlap, their centre lines (``lines`` N×3 slope, intercept, thickness) lie
+    on average closer than ``distance`` × the thicker stalk's thickness."""
+    keep: list[int] = []
+    for i in np.argsort(-np.asarray(scores, np.float64), kind="stable"):
+        dup = False
+        for j in keep:
+            y0, y1 = max(boxes[i, 1], boxes[j, 1]), min(boxes[i, 3], boxes[j, 3])
+            if y1 - y0 < 0.5 * min(boxes[i, 3] - boxes[i, 1], boxes[j, 3] - boxes[j, 1]):
+                continue
+            y = np.linspace(y0, y1, 9)
+            gap = np.abs((lines[i, 0] - lines[j, 0]) * y + lines[i, 1] - lines[j, 1]).mean()
+            if gap < distance * max(lines[i, 2], lines[j, 2]):
+                dup = True
+                break
+        if not dup:
+            keep.append(int(i))
+    return np.array(keep, np.int64)
+
+
+def axis_ceiling(frames, lines: list[np.ndarray], distance: float) -> float:
+    """Fraction of true boxes that survive :func:`axis_nms` on their true centre lines (larger
+    visible area first): the ceiling for a detector that placed every stalk's axis exactly."""
+    kept = sum(len(axis_nms(b, ln, a, distance)) for (_, b, a, _), ln in zip(frames, lines))
+    return kept / max(sum(len(b) for _, b, _, _ in frames), 1)
+
+
 def candidate_coverage(truths: list[np.ndarray], candidates: list[np.ndarray], floors) -> list[float]:
     """Per score floor, the fraction of true boxes (x1 y1 x2 y2 px, one array per frame) overlapped at
     IoU >= 0.5 by at least one candidate (x1 y1 x2 y2 score rows) scoring at least that floor."""
@@ -124,6 +183,10 @@ def main() -> int:
     print(f"\nceiling: recall of the true boxes themselves after box NMS / band NMS (band fraction {args.fraction})")
     for t in sorted(set(args.nms) | {0.2, 0.3, 0.4, 0.5, 0.6}):
         print(f"  IoU {t:.1f}: box {nms_ceiling(frames, t):.3f}   band {band_ceiling(frames, t, args.fraction):.3f}")
+
+    lines = [ln for s in args.scenes for ln in true_centre_lines(s)]
+    print("ceiling with an NMS on the true centre lines (duplicates closer than d x the stalk's thickness): "
+          + "  ".join(f"d {d}: {axis_ceiling(frames, lines, d):.3f}" for d in (0.25, 0.5, 0.75, 1.0)))
 
     path = weights_path(args.detector, "detector")
     print(f"\ndetector {path} (sha256 {sha256_file(path)[:12]}), P/R/F1 at IoU 0.5, score >= "
