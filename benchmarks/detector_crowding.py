@@ -38,15 +38,19 @@ from phenocli.models.weights import sha256_file
 from phenocli.stages.detect import load_model, weights_path
 
 
-def truth_frames(scene: Path) -> list[tuple[Path, np.ndarray, np.ndarray, np.ndarray]]:
-    """(image path, true boxes x1 y1 x2 y2 px, visible areas px, leans) per frame of a synth scene."""
+def _truth_by_image(scene: Path) -> list[tuple[dict, list[dict]]]:
+    """(COCO image record, its annotations) per frame of a synth scene's truth/coco.json, in file order."""
     coco = json.loads((scene / "truth" / "coco.json").read_text())
     by_image: dict[int, list[dict]] = {}
     for a in coco["annotations"]:
         by_image.setdefault(a["image_id"], []).append(a)
+    return [(im, by_image.get(im["id"], [])) for im in coco["images"]]
+
+
+def truth_frames(scene: Path) -> list[tuple[Path, np.ndarray, np.ndarray, np.ndarray]]:
+    """(image path, true boxes x1 y1 x2 y2 px, visible areas px, leans) per frame of a synth scene."""
     out = []
-    for im in coco["images"]:
-        anns = by_image.get(im["id"], [])
+    for im, anns in _truth_by_image(scene):
         boxes = np.array([[a["bbox"][0], a["bbox"][1], a["bbox"][0] + a["bbox"][2], a["bbox"][1] + a["bbox"][3]]
                           for a in anns], np.float64).reshape(-1, 4)
         leans = np.array([lean_of_mask(rasterize_polygons(a["segmentation"], im["height"], im["width"]))
@@ -91,13 +95,9 @@ def centre_line(mask: np.ndarray) -> tuple[float, float, float]:
 def true_centre_lines(scene: Path) -> list[np.ndarray]:
     """Per frame of a synth scene, N×3 (slope, intercept, thickness) of each true stalk's centre
     line (:func:`centre_line`), in the order of :func:`truth_frames`' boxes."""
-    coco = json.loads((scene / "truth" / "coco.json").read_text())
-    by_image: dict[int, list[dict]] = {}
-    for a in coco["annotations"]:
-        by_image.setdefault(a["image_id"], []).append(a)
     return [np.array([centre_line(rasterize_polygons(a["segmentation"], im["height"], im["width"]))
-                      for a in by_image.get(im["id"], [])], np.float64).reshape(-1, 3)
-            for im in coco["images"]]
+                      for a in anns], np.float64).reshape(-1, 3)
+            for im, anns in _truth_by_image(scene)]
 
 
 def axis_nms(boxes: np.ndarray, lines: np.ndarray, scores: np.ndarray, distance: float) -> np.ndarray:

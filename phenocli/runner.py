@@ -341,7 +341,7 @@ class Run:
         params = self.pipeline.params("count")
         if params is None:
             return
-        h, w = self._image_size()
+        h, w = image_size(self.calib, self.disc.frames)
         frames = pd.DataFrame({
             "frame": [f.name for f in self.disc.frames if f.name not in failed],
             "image_width": w,
@@ -359,7 +359,7 @@ class Run:
     def _write_detections(self) -> None:
         """OUT/detections.json: every frame's learned boxes and masks, in COCO, for a person or another stage."""
         failed = {f["frame"] for f in self.result.failures}
-        h, w = self._image_size()
+        h, w = image_size(self.calib, self.disc.frames)
         frames, dets = [], {}
         for frame in self.disc.frames:
             if frame.name in failed:
@@ -370,9 +370,6 @@ class Run:
             frames.append((frame.name, str(frame.left.relative_to(self.disc.root)), w, h))
         write_coco(self.out / "detections.json", frames, dets)
         self.result.outputs.append(self.out / "detections.json")
-
-    def _image_size(self) -> tuple[int, int]:
-        return image_size(self.calib, self.disc.frames)
 
     def execute(self) -> RunResult:
         self.out.mkdir(parents=True, exist_ok=True)
