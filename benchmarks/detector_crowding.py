@@ -38,25 +38,29 @@ from phenocli.models.weights import sha256_file
 from phenocli.stages.detect import load_model, weights_path
 
 
-def _truth_by_image(scene: Path) -> list[tuple[dict, list[dict]]]:
-    """(COCO image record, its annotations) per frame of a synth scene's truth/coco.json, in file order."""
+def true_stalks(scene: Path) -> list[tuple[Path, np.ndarray, np.ndarray, np.ndarray, np.ndarray]]:
+    """Per frame of a synth scene: (image path, true boxes x1 y1 x2 y2 px, visible areas px, leans,
+    centre lines N×3 slope, intercept, thickness px (:func:`centre_line`)). The COCO file is read
+    once and each stalk's mask rasterised once for both its lean and its line."""
     coco = json.loads((scene / "truth" / "coco.json").read_text())
     by_image: dict[int, list[dict]] = {}
     for a in coco["annotations"]:
         by_image.setdefault(a["image_id"], []).append(a)
-    return [(im, by_image.get(im["id"], [])) for im in coco["images"]]
+    out = []
+    for im in coco["images"]:
+        anns = by_image.get(im["id"], [])
+        masks = [rasterize_polygons(a["segmentation"], im["height"], im["width"]) for a in anns]
+        boxes = np.array([[a["bbox"][0], a["bbox"][1], a["bbox"][0] + a["bbox"][2], a["bbox"][1] + a["bbox"][3]]
+                          for a in anns], np.float64).reshape(-1, 4)
+        out.append((scene / im["file_name"], boxes, np.array([a["area"] for a in anns], np.float64),
+                    np.array([lean_of_mask(m) for m in masks], np.int64),
+                    np.array([centre_line(m) for m in masks], np.float64).reshape(-1, 3)))
+    return out
 
 
 def truth_frames(scene: Path) -> list[tuple[Path, np.ndarray, np.ndarray, np.ndarray]]:
     """(image path, true boxes x1 y1 x2 y2 px, visible areas px, leans) per frame of a synth scene."""
-    out = []
-    for im, anns in _truth_by_image(scene):
-        boxes = np.array([[a["bbox"][0], a["bbox"][1], a["bbox"][0] + a["bbox"][2], a["bbox"][1] + a["bbox"][3]]
-                          for a in anns], np.float64).reshape(-1, 4)
-        leans = np.array([lean_of_mask(rasterize_polygons(a["segmentation"], im["height"], im["width"]))
-                          for a in anns], np.int64)
-        out.append((scene / im["file_name"], boxes, np.array([a["area"] for a in anns], np.float64), leans))
-    return out
+    return [f[:4] for f in true_stalks(scene)]
 
 
 def nms_ceiling(frames, threshold: float) -> float:
@@ -90,14 +94,6 @@ def centre_line(mask: np.ndarray) -> tuple[float, float, float]:
         return 0.0, float(centres[0]), float(thickness)
     slope, intercept = np.polyfit(rows.astype(np.float64), centres, 1)
     return float(slope), float(intercept), float(thickness)
-
-
-def true_centre_lines(scene: Path) -> list[np.ndarray]:
-    """Per frame of a synth scene, N×3 (slope, intercept, thickness) of each true stalk's centre
-    line (:func:`centre_line`), in the order of :func:`truth_frames`' boxes."""
-    return [np.array([centre_line(rasterize_polygons(a["segmentation"], im["height"], im["width"]))
-                      for a in anns], np.float64).reshape(-1, 3)
-            for im, anns in _truth_by_image(scene)]
 
 
 def axis_nms(boxes: np.ndarray, lines: np.ndarray, scores: np.ndarray, distance: float) -> np.ndarray:
@@ -163,7 +159,8 @@ def main() -> int:
     args = ap.parse_args()
     torch.set_num_threads(2)
 
-    frames = [f for s in args.scenes for f in truth_frames(s)]
+    stalks = [f for s in args.scenes for f in true_stalks(s)]
+    frames, lines = [f[:4] for f in stalks], [f[4] for f in stalks]
     model, _ = load_model(args.detector, "detector", threads=2)
     lean = isinstance(model.roi_heads, LeanRoIHeads)
     if args.fraction is None:
@@ -184,7 +181,6 @@ def main() -> int:
     for t in sorted(set(args.nms) | {0.2, 0.3, 0.4, 0.5, 0.6}):
         print(f"  IoU {t:.1f}: box {nms_ceiling(frames, t):.3f}   band {band_ceiling(frames, t, args.fraction):.3f}")
 
-    lines = [ln for s in args.scenes for ln in true_centre_lines(s)]
     print("ceiling with an NMS on the true centre lines (duplicates closer than d x the stalk's thickness): "
           + "  ".join(f"d {d}: {axis_ceiling(frames, lines, d):.3f}" for d in (0.25, 0.5, 0.75, 1.0)))
 
