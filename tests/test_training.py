@@ -177,6 +177,26 @@ def test_mask_png_pair(tmp_path):
         D.find_records(tmp_path / "cherry")
 
 
+def test_mask_pieces_within_the_merge_gap_are_one_object(tmp_path):
+    mask = np.zeros((H, W, 3), np.uint8)
+    mask[5:90, 10:20] = (128, 0, 0)      # a trunk ...
+    mask[40:44, 5:60] = (0, 128, 0)      # ... that a branch line (4 px) was drawn across
+    mask[10:80, 60:75] = (128, 0, 0)     # a second trunk, 40 px from the first
+    write_png(tmp_path / "t" / "images" / "a.png", stalk_image([(10, 5, 20, 90), (60, 10, 75, 80)]))
+    write_png(tmp_path / "t" / "masks" / "a.png", mask)
+    pieces = D.find_records(tmp_path / "t", colour="128,0,0").records[0].load()
+    np.testing.assert_array_equal(pieces["boxes"], [[10, 5, 20, 40], [10, 44, 20, 90], [60, 10, 75, 80]])
+    for gap in (4, 15):    # the line's width is enough; 15 does not reach the other trunk
+        s = D.find_records(tmp_path / "t", colour="128,0,0", merge_gap=gap).records[0].load()
+        np.testing.assert_array_equal(s["boxes"], [[10, 5, 20, 90], [60, 10, 75, 80]])
+        # the gap stays unmarked: the object's pixels are the colour's own
+        assert [int(m.sum()) for m in s["masks"]] == [10 * 81, 15 * 70]
+    s = D.find_records(tmp_path / "t", colour="128,0,0", merge_gap=41).records[0].load()
+    np.testing.assert_array_equal(s["boxes"], [[10, 5, 75, 90]])
+    with pytest.raises(PhenoError, match="merge gap"):
+        D.find_records(tmp_path / "t", colour="128,0,0", merge_gap=-1)
+
+
 def test_reader_errors_name_the_file(tmp_path):
     (tmp_path / "empty").mkdir()
     with pytest.raises(PhenoError, match="empty"):
@@ -580,3 +600,10 @@ def test_cherry_trunks_load():
         assert s["masks"].shape == (len(s["boxes"]),) + s["image"].shape[:2]
         b = s["boxes"][0]
         assert (b[3] - b[1]) > 2 * (b[2] - b[0])           # trunks stand upright
+    # single-tree photos: branch lines drawn across a trunk cut it into pieces (19 in cherry_042),
+    # which a 15 px merge gap makes one trunk again
+    split = [r for r in ds.records if r.image_path.stem == "cherry_042"][0]
+    assert len(split.load(masks=False)["boxes"]) == 19
+    merged = D.find_records(CHERRY, colour=(128, 0, 0), merge_gap=15)
+    for r in merged.records[::10] + [r for r in merged.records if r.image_path.stem == "cherry_042"]:
+        assert len(r.load(masks=False)["boxes"]) == 1, r.image_path

@@ -19,7 +19,9 @@ A **sample** is a dict::
   one object.
 * **Mask PNGs**: ``images/NAME.jpg|png`` + ``masks/NAME.png`` (or VOC's ``JPEGImages`` +
   ``SegmentationClass``) where one colour marks the object; objects are the connected components of
-  that colour (8-connected), components under ``min_area`` pixels are dropped.
+  that colour (8-connected), components under ``min_area`` pixels are dropped. Where another label
+  was drawn across an object (a branch line over a trunk) it falls apart into pieces: ``merge_gap``
+  joins pieces that lie within that many pixels of each other into one object.
 
 A folder that is none of these is searched a few levels down and every data set found is combined
 (``DIR/seed_1000/``, ``DIR/seed_1001/`` ...). ``label`` picks a class by name (COCO category,
@@ -48,6 +50,7 @@ from ..models.lean import LABEL_OF_LEAN, UPRIGHT, lean_of_mask
 IMAGE_EXTS = (".jpg", ".jpeg", ".png", ".tif", ".tiff", ".bmp")
 MAX_DEPTH = 3            # how deep a data folder is searched for data sets
 DEFAULT_MIN_AREA = 64    # px: mask components smaller than this are noise, not objects
+DEFAULT_MERGE_GAP = 0    # px: mask pieces this close are one object (0: every component is its own)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -156,6 +159,7 @@ class Record:
     colour: tuple[int, int, int] | None = None   # masks: object colour, RGB
     tolerance: int = 0
     min_area: int = DEFAULT_MIN_AREA
+    merge_gap: int = DEFAULT_MERGE_GAP
 
     def read_pixels(self) -> np.ndarray:
         if self.fmt == "labelme" and not self.image_path.is_file() and self.image_data:
@@ -199,17 +203,29 @@ class Record:
                                           f"'{self.image_path.name}' is {w}×{h}")
         colour = self.colour if self.colour is not None else _single_colour(raw, self.source)
         fg = (np.abs(raw.astype(np.int16) - np.array(colour, np.int16)) <= self.tolerance).all(axis=2)
-        masks = components(fg, self.min_area)
+        masks = components(fg, self.min_area, self.merge_gap)
         return make_sample(self.name, image, masks_to_boxes(masks), masks, np.ones(len(masks), bool))
 
 
-def components(fg: np.ndarray, min_area: int) -> np.ndarray:
-    """The 8-connected components of bool H×W ``fg`` of at least ``min_area`` px, as bool N×H×W."""
-    n, lab, stats, _ = cv2.connectedComponentsWithStats(fg.astype(np.uint8), connectivity=8)
-    keep = [i for i in range(1, n) if stats[i, cv2.CC_STAT_AREA] >= min_area]
+def components(fg: np.ndarray, min_area: int, merge_gap: int = 0) -> np.ndarray:
+    """The objects of bool H×W ``fg`` as bool N×H×W: its 8-connected components, pieces at most
+    ``merge_gap`` px apart counted as one object, those of under ``min_area`` px of ``fg`` dropped.
+    Each object's mask holds only ``fg`` pixels (the gaps between its pieces stay unmarked)."""
+    fg8 = fg.astype(np.uint8)
+    grown = fg8
+    if merge_gap > 0:
+        # growing every piece by half the gap makes pieces within the gap touch
+        r = (int(merge_gap) + 1) // 2
+        grown = cv2.dilate(fg8, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1)))
+    n, lab, _, _ = cv2.connectedComponentsWithStats(grown, connectivity=8)
+    lab = np.where(fg, lab, 0)
+    areas = np.bincount(lab.ravel(), minlength=n)
+    keep = [i for i in range(1, n) if areas[i] >= min_area]
+    objects = [lab == i for i in keep]
     # order left to right, so instance order is stable and readable
-    keep.sort(key=lambda i: (stats[i, cv2.CC_STAT_LEFT], stats[i, cv2.CC_STAT_TOP]))
-    return np.array([lab == i for i in keep], bool).reshape(-1, *fg.shape)
+    firsts = [(int(np.argmax(m.any(axis=0))), int(np.argmax(m.any(axis=1)))) for m in objects]
+    order = sorted(range(len(objects)), key=lambda k: firsts[k])
+    return np.array([objects[k] for k in order], bool).reshape(-1, *fg.shape)
 
 
 def _single_colour(raw: np.ndarray, path: Path) -> tuple[int, int, int]:
@@ -396,7 +412,8 @@ def _mask_layout(folder: Path) -> tuple[Path, Path] | None:
     return None
 
 
-def _mask_records(images: Path, masks: Path, root: Path, colour, tolerance, min_area, notes) -> list[Record]:
+def _mask_records(images: Path, masks: Path, root: Path, colour, tolerance, min_area, merge_gap,
+                  notes) -> list[Record]:
     by_stem: dict[str, Path] = {}
     for p in sorted(images.iterdir()):
         if p.is_file() and p.suffix.lower() in IMAGE_EXTS and not p.name.startswith("."):
@@ -416,7 +433,7 @@ def _mask_records(images: Path, masks: Path, root: Path, colour, tolerance, min_
             raise PhenoError(m, f"mask has no image {images.name}/{m.stem}.jpg|png in {images}")
         used.add(m.stem)
         out.append(Record(_name(root, ip, m.stem), ip, m, "masks", colour=colour, tolerance=tolerance,
-                          min_area=min_area))
+                          min_area=min_area, merge_gap=merge_gap))
     unlabelled = len(set(by_stem) - used)
     if unlabelled:
         notes.append(f"{images}: {unlabelled} image(s) without a mask skipped")
@@ -439,7 +456,8 @@ def _scan(folder: Path, root: Path, depth: int, opts: dict, found: list, notes: 
     """Add the data sets of ``folder`` (or, if it holds none, of its sub-folders) to ``found``."""
     layout = _mask_layout(folder)
     if layout is not None:
-        recs = _mask_records(*layout, root, opts["colour"], opts["tolerance"], opts["min_area"], notes)
+        recs = _mask_records(*layout, root, opts["colour"], opts["tolerance"], opts["min_area"],
+                             opts["merge_gap"], notes)
         found.append((layout[1], "mask PNGs", recs))
         return
     jsons = _coco_candidates(folder) or sorted(p for p in folder.glob("*.json") if not p.name.startswith("."))
@@ -478,14 +496,15 @@ def parse_colour(text: str | tuple | list | None) -> tuple[int, int, int] | None
 
 
 def find_records(data: str | Path | list, *, label: str | None = None, colour=None, tolerance: int = 0,
-                 min_area: int = DEFAULT_MIN_AREA) -> DataSet:
+                 min_area: int = DEFAULT_MIN_AREA, merge_gap: int = DEFAULT_MERGE_GAP) -> DataSet:
     """Find every labelled image under ``data`` (a folder, an annotation file, or a list of them).
 
     Raises PhenoError for a missing or empty folder, a JSON that is neither COCO nor LabelMe, an
     image that an annotation names and that does not exist, and when nothing labelled is found.
     """
     if isinstance(data, (list, tuple)):
-        parts = [find_records(d, label=label, colour=colour, tolerance=tolerance, min_area=min_area) for d in data]
+        parts = [find_records(d, label=label, colour=colour, tolerance=tolerance, min_area=min_area,
+                              merge_gap=merge_gap) for d in data]
         if not parts:
             raise PhenoError(None, "no data folder given")
         if len(parts) > 1:   # names are relative to each part's folder: say which folder
@@ -497,7 +516,10 @@ def find_records(data: str | Path | list, *, label: str | None = None, colour=No
         _check_unique(ds.records)
         return ds
     root = Path(data)
-    opts = {"label": label, "colour": parse_colour(colour), "tolerance": int(tolerance), "min_area": int(min_area)}
+    if int(merge_gap) < 0:
+        raise PhenoError(None, f"merge gap must be >= 0 px, got {merge_gap!r}")
+    opts = {"label": label, "colour": parse_colour(colour), "tolerance": int(tolerance), "min_area": int(min_area),
+            "merge_gap": int(merge_gap)}
     found: list = []
     notes: list[str] = []
     unknown: list[Path] = []

@@ -208,8 +208,8 @@ def _read_init(path, kind: str) -> tuple[dict, dict, str]:
 
 
 def _train(kind: str, data, out, *, epochs, batch_size, lr, device, resume, val_fraction, seed, config, image_size,
-           progress, label, colour, tolerance, min_area, optimizer, weight_decay, workers, augment, amp, pretrained,
-           pad, max_width, score_threshold, log, init=None) -> dict:
+           progress, label, colour, tolerance, min_area, merge_gap, optimizer, weight_decay, workers, augment, amp,
+           pretrained, pad, max_width, score_threshold, log, init=None) -> dict:
     t_start = time.time()
     out = Path(out)
     ckpt_path = Path(str(out) + ".ckpt")
@@ -224,10 +224,10 @@ def _train(kind: str, data, out, *, epochs, batch_size, lr, device, resume, val_
 
     settings = {"seed": int(seed), "val_fraction": float(val_fraction), "config": config, "image_size": image_size,
                 "label": label, "colour": None if colour is None else list(colour) if not isinstance(colour, str)
-                else colour, "tolerance": tolerance, "min_area": min_area, "batch_size": batch_size,
-                "optimizer": optimizer, "lr": lr, "weight_decay": weight_decay, "augment": bool(augment),
-                "amp": bool(amp), "pretrained_backbone": bool(pretrained), "pad": pad, "max_width": max_width,
-                "score_threshold": score_threshold, "init": None}
+                else colour, "tolerance": tolerance, "min_area": min_area, "merge_gap": merge_gap,
+                "batch_size": batch_size, "optimizer": optimizer, "lr": lr, "weight_decay": weight_decay,
+                "augment": bool(augment), "amp": bool(amp), "pretrained_backbone": bool(pretrained), "pad": pad,
+                "max_width": max_width, "score_threshold": score_threshold, "init": None}
     if init is not None and resume is not None:
         raise PhenoError(None, "give --init (start from weights) or --resume (continue a run), not both")
     init_state = None
@@ -258,7 +258,7 @@ def _train(kind: str, data, out, *, epochs, batch_size, lr, device, resume, val_
 
     # data
     ds = find_records(data, label=settings["label"], colour=settings["colour"], tolerance=settings["tolerance"],
-                      min_area=settings["min_area"])
+                      min_area=settings["min_area"], merge_gap=settings.get("merge_gap", 0))
     for note in ds.notes:
         log(f"note: {note}")
     train_recs, val_recs = split(ds.records, settings["val_fraction"], settings["seed"])
@@ -436,15 +436,15 @@ def _printer(progress: bool):
 def train_detector(data, out, *, epochs: int | None = None, batch_size: int = 4, lr: float | None = None,
                    device: str = "auto", resume=None, val_fraction: float = 0.15, seed: int = 0, config=None,
                    image_size: int | None = None, progress: bool = True, label: str | None = None,
-                   colour=None, tolerance: int = 0, min_area: int = 64, optimizer: str | None = None,
-                   weight_decay: float | None = None, workers: int | None = None, augment: bool = True,
-                   amp: bool = False, pretrained: bool = True, score_threshold: float | None = None,
-                   log=None, init=None) -> dict:
+                   colour=None, tolerance: int = 0, min_area: int = 64, merge_gap: int = 0,
+                   optimizer: str | None = None, weight_decay: float | None = None, workers: int | None = None,
+                   augment: bool = True, amp: bool = False, pretrained: bool = True,
+                   score_threshold: float | None = None, log=None, init=None) -> dict:
     """Fine-tune the Faster R-CNN stalk detector on the labelled images under ``data``; write the
     best model (by validation AP50) to ``out`` and a checkpoint to ``out``.ckpt after every epoch.
 
     ``image_size``: the detector's internal resize (shorter side, px; default: the model's own).
-    ``label``/``colour``/``tolerance``/``min_area``: see :func:`find_records`. ``resume``: a
+    ``label``/``colour``/``tolerance``/``min_area``/``merge_gap``: see :func:`find_records`. ``resume``: a
     checkpoint to continue from (its settings are used; ``epochs`` is the total to reach, default
     the checkpoint's; without ``resume`` the default is 20, segmenter 30). ``init``: a weights file
     to start from instead of the ImageNet backbone (fine-tuning the shipped weights on your own
@@ -454,18 +454,19 @@ def train_detector(data, out, *, epochs: int | None = None, batch_size: int = 4,
     """
     return _train("detector", data, out, epochs=epochs, batch_size=batch_size, lr=lr, device=device, resume=resume,
                   val_fraction=val_fraction, seed=seed, config=config, image_size=image_size, progress=progress,
-                  label=label, colour=colour, tolerance=tolerance, min_area=min_area, optimizer=optimizer,
-                  weight_decay=weight_decay, workers=workers, augment=augment, amp=amp, pretrained=pretrained,
+                  label=label, colour=colour, tolerance=tolerance, min_area=min_area, merge_gap=merge_gap,
+                  optimizer=optimizer, weight_decay=weight_decay, workers=workers, augment=augment, amp=amp,
+                  pretrained=pretrained,
                   pad=None, max_width=None, score_threshold=score_threshold, log=log or _printer(progress), init=init)
 
 
 def train_segmenter(data, out, *, epochs: int | None = None, batch_size: int = 8, lr: float | None = None,
                     device: str = "auto", resume=None, val_fraction: float = 0.15, seed: int = 0, config=None,
                     image_size: int | None = None, progress: bool = True, label: str | None = None,
-                    colour=None, tolerance: int = 0, min_area: int = 64, optimizer: str | None = None,
-                    weight_decay: float | None = None, workers: int | None = None, augment: bool = True,
-                    amp: bool = False, pretrained: bool = True, pad: int = 4, max_width: int | None = None,
-                    log=None, init=None) -> dict:
+                    colour=None, tolerance: int = 0, min_area: int = 64, merge_gap: int = 0,
+                    optimizer: str | None = None, weight_decay: float | None = None, workers: int | None = None,
+                    augment: bool = True, amp: bool = False, pretrained: bool = True, pad: int = 4,
+                    max_width: int | None = None, log=None, init=None) -> dict:
     """Fine-tune the FCN stalk segmenter on snips cut from the ground-truth boxes under ``data``
     (grown by ``pad`` px, each with its own object's mask; at their own size, or resized to
     ``image_size`` rows and at most ``max_width`` columns, default twice that); write the best model
@@ -473,8 +474,9 @@ def train_segmenter(data, out, *, epochs: int | None = None, batch_size: int = 8
     Otherwise as :func:`train_detector`."""
     return _train("segmenter", data, out, epochs=epochs, batch_size=batch_size, lr=lr, device=device, resume=resume,
                   val_fraction=val_fraction, seed=seed, config=config, image_size=image_size, progress=progress,
-                  label=label, colour=colour, tolerance=tolerance, min_area=min_area, optimizer=optimizer,
-                  weight_decay=weight_decay, workers=workers, augment=augment, amp=amp, pretrained=pretrained,
+                  label=label, colour=colour, tolerance=tolerance, min_area=min_area, merge_gap=merge_gap,
+                  optimizer=optimizer, weight_decay=weight_decay, workers=workers, augment=augment, amp=amp,
+                  pretrained=pretrained,
                   pad=pad, max_width=max_width, score_threshold=None, log=log or _printer(progress), init=init)
 
 
@@ -528,6 +530,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--colour", default=None, help="mask PNGs: the object's colour R,G,B, e.g. 128,0,0")
     ap.add_argument("--tolerance", type=int, default=0, help="mask PNGs: colour tolerance per channel")
     ap.add_argument("--min-area", type=int, default=64, help="mask PNGs: smallest object in px")
+    ap.add_argument("--merge-gap", type=int, default=0,
+                    help="mask PNGs: pieces of the colour at most this many px apart are one object (for "
+                         "objects that other labels were drawn across, e.g. 15 for the cherry trunks)")
     ap.add_argument("--pad", type=int, default=4, help="segmenter: px added around each box")
     ap.add_argument("--workers", type=int, default=None, help="data-loading processes")
     ap.add_argument("--no-augment", action="store_true")
@@ -537,8 +542,8 @@ def main(argv: list[str] | None = None) -> int:
     a = ap.parse_args(argv)
     kw = dict(lr=a.lr, device=a.device, resume=a.resume, val_fraction=a.val_fraction, seed=a.seed,
               image_size=a.image_size, progress=not a.quiet, label=a.label, colour=a.colour, tolerance=a.tolerance,
-              min_area=a.min_area, optimizer=a.optimizer, weight_decay=a.weight_decay, workers=a.workers,
-              augment=not a.no_augment, amp=a.amp, pretrained=not a.no_pretrained, init=a.init)
+              min_area=a.min_area, merge_gap=a.merge_gap, optimizer=a.optimizer, weight_decay=a.weight_decay,
+              workers=a.workers, augment=not a.no_augment, amp=a.amp, pretrained=not a.no_pretrained, init=a.init)
     kw["epochs"] = a.epochs
     if a.batch_size is not None:
         kw["batch_size"] = a.batch_size
