@@ -19,7 +19,8 @@ from torch import nn
 from torchvision.models.detection import FasterRCNN
 from torchvision.models.detection.anchor_utils import AnchorGenerator
 from torchvision.models.detection.faster_rcnn import FastRCNNPredictor, TwoMLPHead
-from torchvision.models.detection.roi_heads import RoIHeads
+from torchvision.models.detection import _utils as det_utils
+from torchvision.models.detection.roi_heads import RoIHeads, fastrcnn_loss
 from torchvision.ops import boxes as box_ops
 from torchvision.ops import FeaturePyramidNetwork, MultiScaleRoIAlign
 from torchvision.ops.feature_pyramid_network import LastLevelMaxPool
@@ -53,6 +54,9 @@ DETECTOR_DEFAULTS: dict = {
     "lean_classes": False,              # classes upright / down-right / down-left instead of one stalk class (models/lean.py)
     "band_nms_thresh": 0.3,             # lean_classes: final NMS on the IoU of the stalk bands the boxes imply
     "band_fraction": 0.3,               # lean_classes: a leaning band's width as a fraction of its box's width
+    "cascade_fg_iou": [],               # lean_classes: refinement stages after the box head, each trained from this IoU
+    "cascade_box_weights": [[20.0, 20.0, 10.0, 10.0], [30.0, 30.0, 15.0, 15.0]],   # their box coders (Cascade R-CNN's)
+    "cascade_loss_weights": [0.5, 0.25],                                           # their losses' weights
 }
 
 
@@ -118,9 +122,12 @@ class LeanRoIHeads(RoIHeads):
     band_fraction: float = 0.3
 
     def postprocess_detections(self, class_logits, box_regression, proposals, image_shapes):
-        boxes_per_image = [p.shape[0] for p in proposals]
-        pred_boxes = self.box_coder.decode(box_regression, proposals)
-        pred_scores = torch.softmax(class_logits, -1)
+        return self.final_step(self.box_coder.decode(box_regression, proposals), torch.softmax(class_logits, -1),
+                               [p.shape[0] for p in proposals], image_shapes)
+
+    def final_step(self, pred_boxes, pred_scores, boxes_per_image, image_shapes):
+        """Per image (boxes, stalk scores, labels) from every proposal's decoded boxes (P×classes×4)
+        and class probabilities (P×classes): score cut, same-lean merge, band NMS."""
         all_boxes, all_scores, all_labels = [], [], []
         for boxes, scores, shape in zip(pred_boxes.split(boxes_per_image, 0),
                                         pred_scores.split(boxes_per_image, 0), image_shapes):
@@ -142,6 +149,81 @@ class LeanRoIHeads(RoIHeads):
             all_scores.append(stalk[keep])
             all_labels.append(labels[keep])
         return all_boxes, all_scores, all_labels
+
+
+class CascadeRoIHeads(LeanRoIHeads):
+    """:class:`LeanRoIHeads` followed by refinement stages, as in Cascade R-CNN (Cai & Vasconcelos,
+    CVPR 2018): each stage pools the previous stage's boxes again and regresses them once more,
+    trained on samples from a higher IoU (``cascade_fg_iou``). A box lying between two crowded
+    stalks overlaps both at IoU ≈ 0.5, a stalk sample for the first head; a stage trained from 0.6
+    learns to move it onto one of them. The stalk score is the mean of every stage's probabilities.
+    """
+
+    REFINE_FLOOR = 0.02   # stalk probability of the first head below which a proposal is not refined
+
+    def forward(self, features, proposals, image_shapes, targets=None):
+        losses = {}
+        if self.training:
+            proposals, _, labels, box_targets = self.select_training_samples(proposals, targets)
+        logits, deltas = self.box_predictor(self.box_head(self.box_roi_pool(features, proposals, image_shapes)))
+        if self.training:
+            losses["loss_classifier"], losses["loss_box_reg"] = fastrcnn_loss(logits, deltas, labels, box_targets)
+        probs = [torch.softmax(logits, -1)]
+        decoded = self.box_coder.decode(deltas, proposals)
+        if not self.training:
+            # refine only what the first head does not already call background (speed: ~1000 proposals a frame)
+            flat = torch.cat(proposals)
+            image_of = torch.repeat_interleave(torch.arange(len(proposals), device=flat.device),
+                                               torch.tensor([len(q) for q in proposals], device=flat.device))
+            keep = torch.where(1.0 - probs[0][:, 0] >= self.REFINE_FLOOR)[0]    # ascending: images stay in order
+            probs, decoded, flat, image_of = [probs[0][keep]], decoded[keep], flat[keep], image_of[keep]
+            proposals = [flat[image_of == i] for i in range(len(proposals))]
+        for k, (head, predictor) in enumerate(zip(self.stage_heads, self.stage_predictors)):
+            boxes = self._best_class_boxes(decoded, probs[-1], proposals, image_shapes)
+            if self.training:
+                boxes, labels, box_targets = self._stage_samples(k, boxes, targets)
+            logits, deltas = predictor(head(self.box_roi_pool(features, boxes, image_shapes)))
+            if self.training:
+                cls, reg = fastrcnn_loss(logits, deltas, labels, box_targets)
+                losses[f"loss_classifier_{k + 2}"] = cls * self.stage_loss_weights[k]
+                losses[f"loss_box_reg_{k + 2}"] = reg * self.stage_loss_weights[k]
+            probs.append(torch.softmax(logits, -1))
+            decoded = self.stage_coders[k].decode(deltas, boxes)
+            proposals = boxes
+        if self.training:
+            return [], losses
+        # the later stages score boxes the earlier ones placed: their mean is the ensemble Cascade R-CNN uses
+        n = [p.shape[0] for p in proposals]
+        score = torch.stack(probs).mean(0)
+        boxes, scores, labels = self.final_step(decoded, score, n, image_shapes)
+        return [{"boxes": b, "scores": s, "labels": lab} for b, s, lab in zip(boxes, scores, labels)], {}
+
+    @staticmethod
+    def _best_class_boxes(decoded, probs, proposals, image_shapes) -> list[torch.Tensor]:
+        """Each proposal's box of its most likely stalk class, clipped, detached, split per image."""
+        labels = probs[:, 1:].argmax(dim=1) + 1
+        boxes = decoded[torch.arange(len(decoded), device=decoded.device), labels].detach()
+        out = []
+        for b, shape in zip(boxes.split([p.shape[0] for p in proposals], 0), image_shapes):
+            out.append(box_ops.clip_boxes_to_image(b, shape))
+        return out
+
+    def _stage_samples(self, k: int, boxes, targets):
+        # torchvision's sampling with this stage's matcher and box coder in place of the first head's
+        saved = self.proposal_matcher, self.box_coder
+        self.proposal_matcher, self.box_coder = self.stage_matchers[k], self.stage_coders[k]
+        try:
+            boxes, _, labels, box_targets = self.select_training_samples(boxes, targets)
+        finally:
+            self.proposal_matcher, self.box_coder = saved
+        return boxes, labels, box_targets
+
+    def init_stages_from_first(self) -> None:
+        """Start every refinement stage as a copy of the first box head (fine-tuning a detector
+        trained without them: the stages then begin by repeating its regression, at their finer scale)."""
+        for head, predictor in zip(self.stage_heads, self.stage_predictors):
+            head.load_state_dict(self.box_head.state_dict())
+            predictor.load_state_dict(self.box_predictor.state_dict())
 
 
 def build_detector(config: dict | None = None, pretrained_backbone: bool = True) -> FasterRCNN:
@@ -187,6 +269,20 @@ def build_detector(config: dict | None = None, pretrained_backbone: bool = True)
         model.roi_heads.__class__ = LeanRoIHeads
         model.roi_heads.band_thresh = float(c["band_nms_thresh"])
         model.roi_heads.band_fraction = float(c["band_fraction"])
+    stages = [float(v) for v in c["cascade_fg_iou"]]
+    if stages:
+        if not lean:
+            raise ValueError("cascade_fg_iou needs lean_classes")
+        if len(stages) > min(len(c["cascade_box_weights"]), len(c["cascade_loss_weights"])):
+            raise ValueError("cascade_box_weights and cascade_loss_weights need an entry per cascade stage")
+        h = model.roi_heads
+        h.__class__ = CascadeRoIHeads
+        h.stage_heads = nn.ModuleList(TwoMLPHead(backbone.out_channels * res * res, rep) for _ in stages)
+        h.stage_predictors = nn.ModuleList(FastRCNNPredictor(rep, 4) for _ in stages)
+        h.stage_matchers = [det_utils.Matcher(t, t, allow_low_quality_matches=False) for t in stages]
+        h.stage_coders = [det_utils.BoxCoder(tuple(float(v) for v in w))
+                          for w in c["cascade_box_weights"][: len(stages)]]
+        h.stage_loss_weights = [float(v) for v in c["cascade_loss_weights"][: len(stages)]]
     return model
 
 

@@ -279,7 +279,12 @@ def _train(kind: str, data, out, *, epochs, batch_size, lr, device, resume, val_
         raise PhenoError(None, f"{kind} config: {exc}") from None
     if init_state is not None:
         try:
-            model.load_state_dict(init_state)
+            missing, unexpected = model.load_state_dict(init_state, strict=False)
+            new_stages = [k for k in missing if k.startswith(("roi_heads.stage_heads.", "roi_heads.stage_predictors."))]
+            if unexpected or len(new_stages) != len(missing):
+                model.load_state_dict(init_state)     # raises, naming the keys
+            if new_stages:
+                model.roi_heads.init_stages_from_first()
         except RuntimeError as exc:
             raise PhenoError(init, f"weights do not fit the {kind} built with this call's settings: "
                                    f"{str(exc).splitlines()[0]}") from None
