@@ -13,8 +13,10 @@ from typer.testing import CliRunner
 
 from phenocli.cli import app
 from phenocli.evaluate import evaluate_run
+from phenocli.models.weights import read_weights
 
 EXAMPLE = Path(__file__).resolve().parents[1] / "examples" / "sorghum_row"
+WEIGHTS = Path(__file__).resolve().parents[1] / "weights"
 
 
 def test_width_and_count_run_on_raw_frames_with_the_shipped_weights(tmp_path):
@@ -34,7 +36,8 @@ def test_width_and_count_run_on_raw_frames_with_the_shipped_weights(tmp_path):
     assert got["mask_iou"] >= 0.7
     assert got["width_n_measured"] >= 5 and got["width_mae"] <= 1.6
     stalks = pd.read_csv(out / "stalks.csv")
-    assert (stalks["score"] >= 0.8).all()           # the shipped detector's tuned score threshold
+    tuned = read_weights(WEIGHTS / "detector.pt")["config"]["box_score_thresh"]
+    assert (stalks["score"] >= tuned).all()          # the shipped detector's own tuned score threshold
     anns = json.loads((out / "detections.json").read_text())["annotations"]
     assert {a["lean"] for a in anns} <= {-1, 0, 1} and len({a["lean"] for a in anns}) >= 2
     r = CliRunner().invoke(app, ["count", str(scene), "--out", str(tmp_path / "count"), "-q"])
