@@ -33,22 +33,26 @@ from phenocli.training.engine import evaluate_detector, evaluate_segmenter, pred
 CHERRY = Path(__file__).resolve().parents[2] / "shared" / "data" / "trunks" / "cherry"
 
 
-def held_out(data: Path, settings: dict, merge_gap: int | None = None) -> list[dict]:
-    """The validation samples of a training run with ``settings`` (its split, colour and merge gap,
-    or ``merge_gap`` in its place)."""
+def split_of(settings: dict, merge_gap: int | None = None) -> tuple:
+    """What picks a training run's held-out samples: its data options and split (``merge_gap`` in
+    place of its own merge gap when given)."""
     gap = settings.get("merge_gap", 0) if merge_gap is None else merge_gap
-    ds = find_records(data, label=settings.get("label"), colour=settings.get("colour"),
-                      tolerance=settings.get("tolerance", 0), min_area=settings.get("min_area", 64),
-                      merge_gap=gap)
-    _, val = split(ds.records, settings["val_fraction"], settings["seed"])
+    return (settings.get("label"), settings.get("colour"), settings.get("tolerance", 0),
+            settings.get("min_area", 64), gap, settings["val_fraction"], settings["seed"])
+
+
+def held_out(data: Path, split_key: tuple) -> list[dict]:
+    """The validation samples (with masks) of a training run whose :func:`split_of` is ``split_key``."""
+    label, colour, tolerance, min_area, gap, val_fraction, seed = split_key
+    ds = find_records(data, label=label, colour=colour, tolerance=tolerance, min_area=min_area, merge_gap=gap)
+    _, val = split(ds.records, val_fraction, seed)
     return [r.load(masks=True) for r in val]
 
 
 def chain_masks(detector, segmenter, sample: dict, pad: int) -> tuple[np.ndarray, np.ndarray]:
     """Detected boxes (N×4, at the detector's own threshold) and the H×W bool trunk pixels the
     segmenter marks inside them."""
-    boxes, scores = predict_boxes(detector, sample["image"], "cpu")
-    boxes = boxes[scores >= detector.roi_heads.score_thresh]
+    boxes, _ = predict_boxes(detector, sample["image"], "cpu")
     h, w = sample["image"].shape[:2]
     marked = np.zeros((h, w), bool)
     for b in boxes:
@@ -97,22 +101,23 @@ def main(argv: list[str] | None = None) -> int:
     detector.eval(), segmenter.eval()
     dset, sset = dmeta["meta"]["settings"], smeta["meta"]["settings"]
 
-    det_samples = held_out(a.data, dset, a.merge_gap)
+    det_split, seg_split = split_of(dset, a.merge_gap), split_of(sset, a.merge_gap)
+    det_samples = held_out(a.data, det_split)
+    # both models usually hold out the same photos: read them once
+    seg_samples = det_samples if seg_split == det_split else held_out(a.data, seg_split)
     d = evaluate_detector(detector, det_samples, "cpu")
-    gap = lambda st: st.get("merge_gap", 0) if a.merge_gap is None else a.merge_gap  # noqa: E731
     print(f"detector {a.detector} (trained {dmeta['meta'].get('epochs_run')} epochs, merge gap "
           f"{dset.get('merge_gap', 0)} px): {len(det_samples)} held-out photos, {d['n_gt']} trunks "
-          f"at merge gap {gap(dset)} px")
+          f"at merge gap {det_split[4]} px")
     print(f"  P / R / F1 {d['precision']:.3f} / {d['recall']:.3f} / {d['f1']:.3f} at score "
           f"{d['score_threshold']:.2f}, AP50 {d['ap50']:.3f}")
 
-    seg_samples = held_out(a.data, sset, a.merge_gap)
     pad = int(sset.get("pad", 4))
     snips = [cut_snip(s["image"], b, pad, m) for s in seg_samples for b, m in zip(s["boxes"], s["masks"])]
     g = evaluate_segmenter(segmenter, snips, "cpu", sset.get("snip_height"), sset.get("snip_max_width"))
     print(f"segmenter {a.segmenter} (trained {smeta['meta'].get('epochs_run')} epochs, merge gap "
           f"{sset.get('merge_gap', 0)} px): {len(seg_samples)} held-out photos, {len(snips)} snips of "
-          f"labelled trunks at merge gap {gap(sset)} px")
+          f"labelled trunks at merge gap {seg_split[4]} px")
     print(f"  trunk pixel IoU {g['iou']:.3f}  precision {g['precision']:.3f}  recall {g['recall']:.3f}")
 
     # the chain runs on the photos both models held out

@@ -38,10 +38,11 @@ from phenocli.models.weights import sha256_file
 from phenocli.stages.detect import load_model, weights_path
 
 
-def true_stalks(scene: Path) -> list[tuple[Path, np.ndarray, np.ndarray, np.ndarray, np.ndarray]]:
+def true_stalks(scene: Path, lines: bool = True) -> list[tuple]:
     """Per frame of a synth scene: (image path, true boxes x1 y1 x2 y2 px, visible areas px, leans,
-    centre lines N×3 slope, intercept, thickness px (:func:`centre_line`)). The COCO file is read
-    once and each stalk's mask rasterised once for both its lean and its line."""
+    centre lines N×3 slope, intercept, thickness px (:func:`centre_line`); without ``lines`` the
+    first four only). The COCO file is read once and each stalk's mask rasterised once for both
+    its lean and its line."""
     coco = json.loads((scene / "truth" / "coco.json").read_text())
     by_image: dict[int, list[dict]] = {}
     for a in coco["annotations"]:
@@ -52,15 +53,17 @@ def true_stalks(scene: Path) -> list[tuple[Path, np.ndarray, np.ndarray, np.ndar
         masks = [rasterize_polygons(a["segmentation"], im["height"], im["width"]) for a in anns]
         boxes = np.array([[a["bbox"][0], a["bbox"][1], a["bbox"][0] + a["bbox"][2], a["bbox"][1] + a["bbox"][3]]
                           for a in anns], np.float64).reshape(-1, 4)
-        out.append((scene / im["file_name"], boxes, np.array([a["area"] for a in anns], np.float64),
-                    np.array([lean_of_mask(m) for m in masks], np.int64),
-                    np.array([centre_line(m) for m in masks], np.float64).reshape(-1, 3)))
+        frame = (scene / im["file_name"], boxes, np.array([a["area"] for a in anns], np.float64),
+                 np.array([lean_of_mask(m) for m in masks], np.int64))
+        if lines:
+            frame += (np.array([centre_line(m) for m in masks], np.float64).reshape(-1, 3),)
+        out.append(frame)
     return out
 
 
 def truth_frames(scene: Path) -> list[tuple[Path, np.ndarray, np.ndarray, np.ndarray]]:
     """(image path, true boxes x1 y1 x2 y2 px, visible areas px, leans) per frame of a synth scene."""
-    return [f[:4] for f in true_stalks(scene)]
+    return true_stalks(scene, lines=False)
 
 
 def nms_ceiling(frames, threshold: float) -> float:

@@ -108,6 +108,13 @@ def transform_and_rpn_kwargs(c: dict, anchors: AnchorGenerator) -> dict:
     )
 
 
+def most_likely_lean(boxes: torch.Tensor, probs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Each proposal's box (P×4) and label (P, 1..3) of its most likely stalk class, from the
+    per-class boxes (P×classes×4) and class probabilities (P×classes) of a lean-class head."""
+    labels = probs[:, 1:].argmax(dim=1) + 1
+    return boxes[torch.arange(len(boxes), device=boxes.device), labels], labels
+
+
 class LeanRoIHeads(RoIHeads):
     """torchvision's box heads with the final step of a lean-class detector (``lean_classes``).
 
@@ -131,10 +138,8 @@ class LeanRoIHeads(RoIHeads):
         all_boxes, all_scores, all_labels = [], [], []
         for boxes, scores, shape in zip(pred_boxes.split(boxes_per_image, 0),
                                         pred_scores.split(boxes_per_image, 0), image_shapes):
-            boxes = box_ops.clip_boxes_to_image(boxes, shape)
+            boxes, labels = most_likely_lean(box_ops.clip_boxes_to_image(boxes, shape), scores)
             stalk = 1.0 - scores[:, 0]
-            labels = scores[:, 1:].argmax(dim=1) + 1
-            boxes = boxes[torch.arange(len(boxes), device=boxes.device), labels]
             keep = torch.where(stalk > self.score_thresh)[0]
             boxes, stalk, labels = boxes[keep], stalk[keep], labels[keep]
             keep = box_ops.remove_small_boxes(boxes, min_size=1e-2)
@@ -201,12 +206,9 @@ class CascadeRoIHeads(LeanRoIHeads):
     @staticmethod
     def _best_class_boxes(decoded, probs, proposals, image_shapes) -> list[torch.Tensor]:
         """Each proposal's box of its most likely stalk class, clipped, detached, split per image."""
-        labels = probs[:, 1:].argmax(dim=1) + 1
-        boxes = decoded[torch.arange(len(decoded), device=decoded.device), labels].detach()
-        out = []
-        for b, shape in zip(boxes.split([p.shape[0] for p in proposals], 0), image_shapes):
-            out.append(box_ops.clip_boxes_to_image(b, shape))
-        return out
+        boxes = most_likely_lean(decoded, probs)[0].detach()
+        return [box_ops.clip_boxes_to_image(b, shape)
+                for b, shape in zip(boxes.split([p.shape[0] for p in proposals], 0), image_shapes)]
 
     def _stage_samples(self, k: int, boxes, targets):
         # torchvision's sampling with this stage's matcher and box coder in place of the first head's
