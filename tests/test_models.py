@@ -119,6 +119,27 @@ def test_frozen_batchnorm_stays_in_eval_mode():
     assert det.roi_heads.training
 
 
+def test_folded_batchnorm_computes_the_same_function():
+    from phenocli.models.backbone import fold_batchnorm
+    torch.manual_seed(1)
+    model = build_backbone(pretrained=True, frozen_bn=True).eval()
+    for m in model.modules():          # statistics far from 0 / 1, so a wrong fold shows
+        if isinstance(m, torch.nn.BatchNorm2d):
+            m.running_mean.uniform_(-0.5, 0.5)
+            m.running_var.uniform_(0.5, 2.0)
+            m.weight.data.uniform_(0.5, 1.5)
+            m.bias.data.uniform_(-0.3, 0.3)
+    x = normalise(torch.randint(0, 256, (1, 3, 96, 70)).float())
+    with torch.no_grad():
+        before = model.forward_levels(x)
+        assert fold_batchnorm(model) == 1 + 16 * 2 + 15      # stem, every depthwise and project, 15 expands
+        after = model.forward_levels(x)
+    assert not any(isinstance(m, torch.nn.BatchNorm2d) for m in model.modules())
+    assert fold_batchnorm(model) == 0                          # folding twice changes nothing
+    for s, a in before.items():
+        assert torch.allclose(after[s], a, rtol=1e-4, atol=1e-4 * float(a.abs().max())), s
+
+
 # ---------------------------------------------------------------- detector
 
 
@@ -326,6 +347,22 @@ def test_weights_round_trip_in_fp16(saved):
 
 class _NotPlainData:
     """A class a weights_only load must refuse to unpickle."""
+
+
+def test_stages_load_folded_models_that_detect_as_the_saved_ones(saved, tmp_path):
+    from phenocli.stages.detect import load_model
+    model, _ = load_model(str(saved["dir"] / "det.pt"), "detector")
+    assert not any(isinstance(m, torch.nn.BatchNorm2d) for m in model.modules())
+    plain, _ = load_weights(saved["dir"] / "det.pt", "detector")
+    x = torch.rand(1, 3, 64, 64, generator=torch.Generator().manual_seed(2))
+    with torch.no_grad():
+        a, b = plain.eval().backbone(x), model.backbone(x)
+    for k in a:
+        assert torch.allclose(a[k], b[k], rtol=1e-4, atol=1e-4 * float(a[k].abs().max())), k
+    img = np.random.default_rng(0).integers(0, 256, (240, 320, 3), dtype=np.uint8)
+    detect(model, img)                                           # runs on the folded model
+    with pytest.raises(ValueError, match="does not match"):    # a folded model is not a weights file
+        save_weights(tmp_path / "folded.pt", model, "detector", TINY_DET, {})
 
 
 def test_weights_file_errors_name_the_file(saved, tmp_path):

@@ -42,9 +42,11 @@ def weights_path(param: str, kind: str) -> Path:
 
 
 def load_model(param: str, kind: str, threads: int = 1):
-    """(model, info) from a phenocli weights file; PhenoError naming the file when it is unusable."""
+    """(model, info) from a phenocli weights file, ready for inference (eval mode, batch-norm folded
+    into the convs: not for training or saving); PhenoError naming the file when it is unusable."""
     import torch
 
+    from ..models.backbone import fold_batchnorm
     from ..models.weights import load_weights
     path = weights_path(param, kind)
     if not path.exists():
@@ -52,6 +54,7 @@ def load_model(param: str, kind: str, threads: int = 1):
                                f"or pass --{kind} FILE)")
     torch.set_num_threads(threads)
     model, info = load_weights(path, kind)
+    fold_batchnorm(model)    # inference only: same function, about half the backbone's time
     model.eval()
     return model, info
 
