@@ -40,3 +40,14 @@ def test_horizontal_blob_gives_a_steep_minor_axis():
     m[40:55, 20:180] = True
     (ax,) = minor_axes(m)
     assert ax.angle_deg == pytest.approx(90.0, abs=1.0)
+
+
+def test_a_window_of_the_mask_gives_the_same_axes_in_image_coordinates():
+    m = np.zeros((300, 400), np.uint8)
+    cv2.ellipse(m, (210, 150), (90, 11), 97, 0, 360, 1, -1)
+    cv2.ellipse(m, (250, 160), (40, 9), 80, 0, 360, 1, -1)
+    whole = minor_axes(m.astype(bool))
+    y0, x0 = 50, 140                  # a window holding both blobs, 2 px clear of them
+    part = minor_axes(m[y0:260, x0:300].astype(bool), offset=(x0, y0))
+    assert len(whole) == 2
+    assert part == whole              # the same floats: the fit sees the same image coordinates

@@ -97,3 +97,24 @@ def test_axes_a_few_rows_apart_over_the_same_columns_coincide():
     assert _axes_coincide(a, row(1257.5, 348.0, 1272.5, 349.2))  # 9 px lower, same columns
     assert not _axes_coincide(a, row(1266.0, 339.0, 1290.0, 339.0))   # overlaps 6.5 of 15 px: a neighbour
     assert not _axes_coincide(a, row(1257.5, 370.0, 1272.5, 370.0))   # 31 px lower: beyond 1.5 widths
+
+
+def test_row_medians_equal_numpys_median_to_the_bit():
+    from phenocli.stages.width import _row_medians, _window
+    rng = np.random.default_rng(3)
+    values = rng.normal(100.0, 5.0, (40, 17)).astype(np.float32)
+    use = rng.random((40, 17)) < 0.6
+    use[0] = False                    # a row with nothing used
+    use[1] = False
+    use[1, 4] = True                  # one value
+    use[2, :2] = True                 # an even count
+    n, med = _row_medians(values, use)
+    assert n.tolist() == use.sum(axis=1).tolist()
+    assert np.isinf(med[0])
+    for r in range(1, 40):
+        assert med[r] == np.median(values[r][use[r]])
+        assert med[r].dtype == np.float32
+    region = np.zeros((30, 50), bool)
+    region[5:9, 40:49] = True
+    assert _window(region, margin=2) == (3, 11, 38, 50)     # clipped at the right edge
+    assert _window(np.zeros((30, 50), bool), margin=2) == (0, 30, 0, 50)

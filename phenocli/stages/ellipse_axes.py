@@ -32,16 +32,19 @@ class Axis:
         return (0.5 * (self.x1 + self.x2), 0.5 * (self.y1 + self.y2))
 
 
-def _clip_to_mask(mask: np.ndarray, cx: float, cy: float, dx: float, dy: float, step: float = 0.1):
+def _clip_to_mask(mask: np.ndarray, cx: float, cy: float, dx: float, dy: float, step: float = 0.1,
+                  offset: tuple[int, int] = (0, 0)):
     """Walk from (cx, cy) both ways along (dx, dy) while inside the mask.
 
-    Returns the two end points, placed half a step outside the last inside sample so that a run of
-    n pixels measures n pixels, or None when the centre itself is outside the mask.
+    ``mask`` is the window of the image whose top-left pixel is ``offset`` (x, y); points are in
+    image coordinates. Returns the two end points, placed half a step outside the last inside
+    sample so that a run of n pixels measures n pixels, or None when the centre itself is outside.
     """
     h, w = mask.shape
+    ox, oy = offset
 
     def inside(x: float, y: float) -> bool:
-        ix, iy = int(round(x)), int(round(y))
+        ix, iy = int(round(x)) - ox, int(round(y)) - oy
         return 0 <= ix < w and 0 <= iy < h and bool(mask[iy, ix])
 
     if not inside(cx, cy):
@@ -57,11 +60,13 @@ def _clip_to_mask(mask: np.ndarray, cx: float, cy: float, dx: float, dy: float, 
     return ends
 
 
-def minor_axes(mask: np.ndarray, min_blob_px: int = 20) -> list[Axis]:
+def minor_axes(mask: np.ndarray, min_blob_px: int = 20, offset: tuple[int, int] = (0, 0)) -> list[Axis]:
     """Return one clipped minor axis per blob of ``mask`` (bool H×W) with at least ``min_blob_px`` pixels.
 
     Each blob gets OpenCV's least-squares ellipse fit on its outer contour; the minor axis runs through
     the ellipse centre and is clipped to the mask, so its length is the mask's width across the blob.
+    ``mask`` may be a window of the image whose top-left pixel is ``offset`` (x, y): the axes are
+    then in image coordinates, exactly as for the whole image's mask, for far less work.
     """
     m = np.ascontiguousarray(mask.astype(np.uint8))
     n, labels, stats, _ = cv2.connectedComponentsWithStats(m, connectivity=8)
@@ -71,7 +76,8 @@ def minor_axes(mask: np.ndarray, min_blob_px: int = 20) -> list[Axis]:
         if area < min_blob_px:
             continue
         blob = labels == i
-        contours, _ = cv2.findContours(blob.astype(np.uint8), cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
+        contours, _ = cv2.findContours(blob.astype(np.uint8), cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE,
+                                       offset=(int(offset[0]), int(offset[1])))
         contour = max(contours, key=len)
         if len(contour) < 5:
             continue
@@ -79,7 +85,7 @@ def minor_axes(mask: np.ndarray, min_blob_px: int = 20) -> list[Axis]:
         # OpenCV's first axis (a0) points along theta; the minor one is whichever is shorter.
         phi = math.radians(theta if a0 <= a1 else theta + 90.0)
         dx, dy = math.cos(phi), math.sin(phi)
-        ends = _clip_to_mask(blob, ex, ey, dx, dy)
+        ends = _clip_to_mask(blob, ex, ey, dx, dy, offset=offset)
         if ends is None:
             continue
         (x1, y1), (x2, y2) = ends

@@ -102,38 +102,53 @@ def _trimmed_line(x: np.ndarray, y: np.ndarray, min_points: int, floor: float = 
     return coef
 
 
-def _centre_column(region: np.ndarray, v_ref: float, reach_px: float) -> float:
+def _centre_column(region: np.ndarray, v_ref: float, reach_px: float, origin: tuple[int, int] = (0, 0)) -> float:
     """Column of the stalk's axis at row ``v_ref``: a line through its rows' centres within ``reach_px``.
 
-    Rows where a leaf hides one side have off-centre midpoints; they are few along a stalk and the
-    trimmed fit drops them, so the position does not depend on which part a frame happens to see.
+    ``region`` is the window of the image whose top-left pixel is ``origin`` (x, y); rows and columns
+    are the image's. Rows where a leaf hides one side have off-centre midpoints; they are few along
+    a stalk and the trimmed fit drops them, so the position does not depend on which part a frame
+    happens to see.
     """
-    rows = np.flatnonzero(region.any(axis=1))
-    rows = rows[np.abs(rows - v_ref) <= max(reach_px, 5.0)]
+    ox, oy = origin
+    any_rows = np.flatnonzero(region.any(axis=1))
+    rows = any_rows[np.abs(any_rows + oy - v_ref) <= max(reach_px, 5.0)]
     if rows.size == 0:
-        rows = np.flatnonzero(region.any(axis=1))
-    centres = np.array([0.5 * (np.flatnonzero(region[r])[[0, -1]].sum()) for r in rows], float)
-    coef = _trimmed_line(rows.astype(float), centres, min_points=8)
+        rows = any_rows
+    sub = region[rows]
+    first = sub.argmax(axis=1)
+    last = sub.shape[1] - 1 - sub[:, ::-1].argmax(axis=1)
+    centres = 0.5 * (first + last + 2 * ox)
+    coef = _trimmed_line((rows + oy).astype(float), centres, min_points=8)
     return float(np.polyval(coef, v_ref)) if coef is not None else float(np.median(centres))
 
 
-def _disparity_profile(disparity: np.ndarray, region: np.ndarray, min_rows: int = 8):
-    """Robust straight-line fit of the stalk's disparity against image row, or None.
+def _row_medians(values: np.ndarray, use: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(count, median) of ``values[r][use[r]]`` for every row r, as np.median gives it, in one sort.
 
-    A stalk is a near-vertical cylinder, so its disparity changes smoothly (linearly for a tilted
-    camera) along it. Per-row medians fitted with trimmed least squares ignore the rows where a
-    nearer leaf's disparity bleeds over the stalk (SGBM's foreground fattening).
+    Rows with no used value get a median of +inf. The median stays in the values' dtype (the mean of
+    the two middle values for an even count), so it equals np.median's to the bit.
     """
-    rows, meds = [], []
-    for r in np.flatnonzero(region.any(axis=1)):
-        v = disparity[r][region[r]]
-        v = v[np.isfinite(v)]
-        if v.size >= 3:
-            rows.append(r)
-            meds.append(np.median(v))
+    n = use.sum(axis=1)
+    vals = np.sort(np.where(use, values, np.inf), axis=1)
+    idx = np.arange(len(vals))
+    lo, hi = vals[idx, np.maximum(n - 1, 0) // 2], vals[idx, np.minimum(n // 2, vals.shape[1] - 1)]
+    return n, (lo + hi) / 2
+
+
+def _disparity_profile(disparity: np.ndarray, region: np.ndarray, min_rows: int = 8, row0: int = 0):
+    """Robust straight-line fit of the stalk's disparity (px) against image row, or None.
+
+    ``disparity`` and ``region`` are a window of the image starting at row ``row0``; the fit is in
+    the image's rows. A stalk is a near-vertical cylinder, so its disparity changes smoothly
+    (linearly for a tilted camera) along it. Per-row medians fitted with trimmed least squares
+    ignore the rows where a nearer leaf's disparity bleeds over the stalk (SGBM's foreground fattening).
+    """
+    n, meds = _row_medians(disparity, region & np.isfinite(disparity))
+    rows = np.flatnonzero(n >= 3)
     if len(rows) < min_rows:
         return None
-    return _trimmed_line(np.asarray(rows, float), np.asarray(meds, float), min_rows)
+    return _trimmed_line((rows + row0).astype(float), meds[rows].astype(float), min_rows)
 
 
 def _full_width_px(region: np.ndarray, band: np.ndarray, p: dict, z: float, cam) -> float:
@@ -186,6 +201,17 @@ def _occluded_end(axis, end: int, d_stalk: float, disparity: np.ndarray, labels:
     return bool(beyond) and max(beyond) > d_stalk + margin
 
 
+def _window(region: np.ndarray, margin: int) -> tuple[int, int, int, int]:
+    """(y0, y1, x0, x1): the bounding rows and columns of ``region``'s pixels widened by ``margin``
+    px and clipped to the image (the whole image for an empty region), end-exclusive."""
+    h, w = region.shape
+    rows, cols = np.flatnonzero(region.any(axis=1)), np.flatnonzero(region.any(axis=0))
+    if not rows.size:
+        return 0, h, 0, w
+    return (max(0, int(rows[0]) - margin), min(h, int(rows[-1]) + 1 + margin),
+            max(0, int(cols[0]) - margin), min(w, int(cols[-1]) + 1 + margin))
+
+
 def _box_core(det: Detection, shape: tuple[int, int]) -> np.ndarray:
     """The middle third of the box's columns: mostly stalk when there is no mask."""
     h, w = shape
@@ -211,9 +237,14 @@ def measure_stalk(det: Detection, mask: np.ndarray | None, disparity: np.ndarray
     h, w = disparity.shape
     row = {c: math.nan for c in COLUMNS}
     row.update(det_id=det.det_id, score=det.score, x1=det.x1, y1=det.y1, x2=det.x2, y2=det.y2, n_axes=0)
-    region = mask if mask is not None and mask.any() else _box_core(det, (h, w))
-    d_all = _median_disparity(disparity, region, p["min_valid_fraction"])
+    full_region = mask if mask is not None and mask.any() else _box_core(det, (h, w))
+    # everything below but the occlusion test reads only the stalk's pixels: work in their bounding
+    # window (2 px wider, so blobs touch its edge only where they touch the image's), in image coordinates
+    y0, y1, x0, x1 = _window(full_region, margin=2)
+    region, disp = full_region[y0:y1, x0:x1], disparity[y0:y1, x0:x1]
+    d_all = _median_disparity(disp, region, p["min_valid_fraction"])
     ys, xs = np.nonzero(region)
+    ys, xs = ys + y0, xs + x0
     u_mid = float(np.median(xs))
     if not math.isfinite(d_all):
         row["status"] = "no_disparity"
@@ -230,13 +261,13 @@ def measure_stalk(det: Detection, mask: np.ndarray | None, disparity: np.ndarray
         pts = np.stack([np.full(h, (u_mid - cam.cx) * z / cam.fx), (v - cam.cy) * z / cam.fy, np.full(h, z)], axis=1)
         heights_cm = plane.height_m(pts) * 100.0
         rows_in = np.abs(heights_cm - p["height_cm"]) <= p["height_tol_cm"]
-        band = region & rows_in[:, None]
+        band = region & rows_in[y0:y1, None]
         band_rows = np.flatnonzero(rows_in)
         # along-row position at the set height, so the same stalk agrees between frames even when it leans
         v_ref = float(band_rows.mean()) if band_rows.size else float(np.median(ys))
     else:
         v_ref = float(np.median(ys))
-    u_ref = _centre_column(region, v_ref, reach_px=0.15 * cam.fy / z) if mask is not None else u_mid
+    u_ref = _centre_column(region, v_ref, 0.15 * cam.fy / z, (x0, y0)) if mask is not None else u_mid
     row["x_m"] = float(point_at_depth(u_ref, v_ref, z, cam.fx, cam.fy, cam.cx, cam.cy)[0])
 
     if mask is None or not mask.any():
@@ -248,14 +279,14 @@ def measure_stalk(det: Detection, mask: np.ndarray | None, disparity: np.ndarray
     if not band.any():
         row["status"] = "not_visible_at_height"
         return row
-    axes = [a for a in minor_axes(band, p["min_blob_px"]) if a.angle_deg <= p["max_axis_angle_deg"]]
+    axes = [a for a in minor_axes(band, p["min_blob_px"], offset=(x0, y0)) if a.angle_deg <= p["max_axis_angle_deg"]]
     row["n_axes"] = len(axes)
     if not axes:
         row["status"] = "no_valid_axis"
         return row
     up = np.asarray(plane.normal) if plane is not None else None
     full_px = _full_width_px(region, band, p, z, cam)
-    profile = _disparity_profile(disparity, region)
+    profile = _disparity_profile(disp, region, row0=y0)
     best = None
     for a in axes:
         if a.length_px < p["min_width_share"] * full_px:
@@ -263,9 +294,9 @@ def measure_stalk(det: Detection, mask: np.ndarray | None, disparity: np.ndarray
         near = band.copy()
         cy_a = a.centre[1]
         reach = max(3.0, a.length_px)
-        near[: max(0, int(cy_a - reach))] = False
-        near[int(cy_a + reach) + 1:] = False
-        d_ax = _median_disparity(disparity, near, p["min_valid_fraction"])
+        near[: max(0, int(cy_a - reach) - y0)] = False
+        near[max(0, int(cy_a + reach) + 1 - y0):] = False
+        d_ax = _median_disparity(disp, near, p["min_valid_fraction"])
         if not math.isfinite(d_ax):
             continue  # the right camera does not see the stalk here: often the shadow of a nearer leaf
         # the stalk's own disparity near the axis: it changes along a stalk seen by a pitched camera
