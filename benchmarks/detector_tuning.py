@@ -7,7 +7,8 @@ The detector runs once per frame (and once on its mirror: the detect stage's def
 with band NMS switched off and a low score floor; every combination of score threshold, band
 fraction and band IoU threshold is then applied to those raw boxes as the detect stage would
 (band NMS per pass, the two passes fused, the score threshold, band NMS) and scored (P/R/F1 at
-IoU 0.5 against the true boxes). ``--no-mirror`` tunes for a single pass. Only band settings that
+IoU 0.5 against the true boxes). ``--no-mirror`` tunes for a single pass; ``--proposals N`` scores
+N region proposals per image, as the detect stage's ``proposals`` setting does. Only band settings that
 keep at least ``--min-ceiling`` (0.98) of the *true* boxes through band NMS are admitted: on a
 few validation rows the settings that suppress hardest can score best by luck, and they then
 delete real stalks on more crowded rows. Prints the best combinations and the
@@ -32,7 +33,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from detector_crowding import band_ceiling, truth_frames  # noqa: E402
 
 from phenocli.metrics import match_boxes, precision_recall_f1  # noqa: E402
-from phenocli.models.detector import LeanRoIHeads, final_nms_off, mirrored_pass, one_pass  # noqa: E402
+from phenocli.models.detector import LeanRoIHeads, final_nms_off, mirrored_pass, one_pass, proposals_limited  # noqa: E402
 from phenocli.models import tta  # noqa: E402
 from phenocli.models.lean import band_nms  # noqa: E402
 from phenocli.models.weights import load_weights, save_weights  # noqa: E402
@@ -80,6 +81,8 @@ def main() -> int:
     ap.add_argument("--scenes", type=Path, nargs="+", required=True)
     ap.add_argument("--write", type=Path, default=None, help="save the weights with the best settings here")
     ap.add_argument("--no-mirror", action="store_true", help="tune for detect.mirror: false (one pass)")
+    ap.add_argument("--proposals", type=int, default=0,
+                    help="region proposals scored per image, as the detect stage's `proposals` (0: the weights' own)")
     ap.add_argument("--min-ceiling", type=float, default=0.98,
                     help="admit band settings that keep at least this share of the true boxes")
     args = ap.parse_args()
@@ -92,8 +95,10 @@ def main() -> int:
     frames = [f for s in args.scenes for f in truth_frames(s)]
     print(f"{len(frames)} frames, {sum(len(f[1]) for f in frames)} true stalks, from "
           f"{', '.join(str(s) for s in args.scenes)}")
-    raw = raw_boxes(model, frames, mirror=not args.no_mirror)
-    print(f"detection: {'one pass' if args.no_mirror else 'image and mirror, fused (detect.mirror: true)'}")
+    with proposals_limited(model, args.proposals):
+        raw = raw_boxes(model, frames, mirror=not args.no_mirror)
+    print(f"detection: {'one pass' if args.no_mirror else 'image and mirror, fused (detect.mirror: true)'}, "
+          f"{args.proposals or model.rpn._post_nms_top_n['testing']} proposals per image")
     ceilings = {(f, t): band_ceiling(frames, t, f) for f, t in itertools.product(FRACTIONS, THRESHOLDS)}
     admitted = {k for k, v in ceilings.items() if v >= args.min_ceiling}
     print(f"band settings keeping >= {args.min_ceiling:.0%} of the true boxes: "

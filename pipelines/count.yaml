@@ -9,6 +9,7 @@ stages:
       weights: ""              # empty = the shipped weights/detector.pt (or --detector FILE)
       rotate90: false          # detect on the image turned 90° clockwise (the paper's option)
       mirror: false            # true: also detect on the mirrored image and fuse the two (2x the time)
+      proposals: 200           # region proposals scored per frame; 0 = the weights file's own (1000)
   - segment:                # masks for boxes that have none
       weights: ""              # empty = the shipped weights/segmenter.pt (or --segmenter FILE)
   - width:
@@ -16,4 +17,4 @@ stages:
   - count:
       merge_tol_m: 0.03        # views of one stalk in overlapping frames agree this closely along the row
       merge_depth_tol_m: 0.08  # ... and in depth
-      same_frame_tol_m: 0.008  # two boxes of one frame closer than this along the row (and 2 cm in depth) are one stalk
+      same_frame_tol_m: 0.005  # two boxes of one frame closer than this along the row (and 1 cm in depth) are one stalk

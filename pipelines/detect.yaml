@@ -5,4 +5,5 @@ stages:
       weights: ""              # empty = the shipped weights/detector.pt
       rotate90: false          # detect on the image turned 90° clockwise, boxes mapped back
       mirror: false            # true: also detect on the mirrored image and fuse the two (2x the time)
+      proposals: 200           # region proposals scored per frame; 0 = the weights file's own (1000)
       min_score: 0.5

@@ -77,7 +77,7 @@ def test_a_stalk_boxed_twice_in_one_frame_counts_once():
     stalks = observe(stalk_x, frame_pos, rng, jitter=0.002)
     # every third view gets a second, lower-scoring, unmeasured box a few mm to the side, as the
     # detector gives beside a nearer stalk
-    extra = stalks.iloc[::3].assign(x_m=lambda d: d["x_m"] + 0.005, depth_m=lambda d: d["depth_m"] + 0.004,
+    extra = stalks.iloc[::3].assign(x_m=lambda d: d["x_m"] + 0.003, depth_m=lambda d: d["depth_m"] + 0.004,
                                     score=0.85, status="occluded_at_height", width_mm=np.nan)
     frames = pd.DataFrame({"frame": [f"f{k}" for k in range(len(frame_pos))], "image_width": W, "position_m": frame_pos})
     both = pd.concat([stalks, extra], ignore_index=True)

@@ -21,7 +21,8 @@ def test_recount_matches_the_run_and_follows_its_settings(tmp_path):
     for tol in (0.008, 0.0):
         out = tmp_path / f"tol{tol}"
         r = CliRunner().invoke(app, ["count", str(EXAMPLE), "--detections", str(EXAMPLE / "truth" / "coco.json"),
-                                     "--out", str(out), "-q", "--set", f"count.same_frame_tol_m={tol}"])
+                                     "--out", str(out), "-q", "--set", f"count.same_frame_tol_m={tol}",
+                                     "--set", "count.same_frame_depth_tol_m=0.02"])
         assert r.exit_code == 0, r.output
         ce = count_errors(pd.read_csv(out / "plots.csv", dtype={"plot_id": str}), pd.read_csv(EXAMPLE / "truth" / "row.csv"))
         runs[tol] = (out, 100.0 * (ce["stalks"].sum() - ce["true_stalks"].sum()) / ce["true_stalks"].sum())
@@ -29,6 +30,6 @@ def test_recount_matches_the_run_and_follows_its_settings(tmp_path):
     out_on, err_on = runs[0.008]
     out_off, err_off = runs[0.0]
     assert err_on != err_off
-    assert bench.row_error_pct(out_on, EXAMPLE, {}) == err_on
+    assert bench.row_error_pct(out_on, EXAMPLE, {"same_frame_depth_tol_m": 0.02}) == err_on
     assert bench.row_error_pct(out_on, EXAMPLE, {"same_frame_tol_m": 0.0}) == err_off
     assert bench.row_error_pct(out_off, EXAMPLE, {"same_frame_tol_m": 0.008, "same_frame_depth_tol_m": 0.02}) == err_on

@@ -81,9 +81,9 @@ def test_count_without_widths_gives_the_same_row_count(tmp_path, same_frame_merg
                       pd.read_csv(EXAMPLE / "truth" / "row.csv"))
     err = abs(ce["stalks"].sum() - ce["true_stalks"].sum())
     if same_frame_merge:
-        # true boxes have no duplicates; the merge can only join stalks that touch, one behind the
+        # true boxes have no duplicates; the merge could only join stalks that touch, one behind the
         # other: the row has two such pairs (stalks 35/36, 0.5 mm apart along the row and 22 mm in
-        # depth, and 43/44, 2.7 mm and 15 mm), and one of them is lost to the count
-        assert err <= 1
+        # depth, and 43/44, 2.7 mm and 15 mm), which its 1 cm depth tolerance keeps apart
+        assert err == 0
     else:
         assert err <= 0.03 * ce["true_stalks"].sum()

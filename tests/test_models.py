@@ -198,6 +198,24 @@ def test_detect_runs_and_boxes_are_in_image_pixels():
         assert arr[:, [1, 3]].min() >= 0 and arr[:, [1, 3]].max() <= 96
 
 
+def test_proposals_cap_what_the_rpn_passes_on_and_the_setting_comes_back():
+    from phenocli.models.detector import proposals_limited
+    torch.manual_seed(0)
+    model = build_detector({**TINY_DET, "box_score_thresh": 0.0}, pretrained_backbone=False).eval()
+    passed = []
+    hook = model.rpn.register_forward_hook(lambda m, i, out: passed.append(len(out[0][0])))
+    img = np.random.default_rng(0).integers(0, 255, (96, 130, 3), dtype=np.uint8)
+    detect(model, img, proposals=7)
+    detect(model, img)
+    hook.remove()
+    assert passed[0] == 7 and passed[1] > 7          # the weights' own 100 (fewer only after the RPN's NMS)
+    assert model.rpn._post_nms_top_n["testing"] == 100
+    with pytest.raises(RuntimeError), proposals_limited(model, 3):
+        assert model.rpn._post_nms_top_n["testing"] == 3
+        raise RuntimeError("inside")
+    assert model.rpn._post_nms_top_n["testing"] == 100
+
+
 def _bright_box(t: torch.Tensor) -> list[float]:
     """Edge-coordinate box (x1, y1, x2, y2) of the pixels brighter than 0.5 in a 3×H×W tensor."""
     ys, xs = torch.nonzero(t[0] > 0.5, as_tuple=True)

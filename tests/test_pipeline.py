@@ -25,6 +25,7 @@ def test_template_lists_every_default_and_is_itself_valid(tmp_path):
 
 def test_all_errors_reported_at_once():
     doc = {"stages": [{"disparty": {}}, {"width": {"heigth_cm": 30, "method": "guess", "max_axis_angle_deg": "x"}},
+                      {"detect": {"proposals": -3}},
                       {"count": {"merge_tol_m": -1, "same_frame_tol_m": -0.01}}], "colour": 1}
     with pytest.raises(PhenoError) as e:
         pipeline_from_dict(doc, "bad.yaml")
@@ -35,6 +36,7 @@ def test_all_errors_reported_at_once():
                  "max_axis_angle_deg: must be a number",
                  "merge_tol_m must be > 0",
                  "same_frame_tol_m must be >= 0",
+                 "proposals must be a whole number >= 0",
                  "unknown top-level key 'colour'"):
         assert part in msg
     assert msg.startswith("bad.yaml: invalid pipeline")

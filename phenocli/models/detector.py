@@ -375,6 +375,23 @@ def final_nms_off(model: nn.Module, score_floor: float) -> Iterator[None]:
             heads.band_thresh = saved[3]
 
 
+@contextmanager
+def proposals_limited(model: nn.Module, proposals: int | None) -> Iterator[None]:
+    """Within the block the detector scores at most ``proposals`` region proposals per image at
+    inference (its RPN's best after NMS; None or 0: the weights' own ``rpn_post_nms_top_n_test``).
+    The model's own setting is restored on leaving, also after an error."""
+    if not proposals:
+        yield
+        return
+    counts = model.rpn._post_nms_top_n
+    saved = counts["testing"]
+    counts["testing"] = int(proposals)
+    try:
+        yield
+    finally:
+        counts["testing"] = saved
+
+
 def mirrored_pass(model: nn.Module, img: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """:func:`one_pass` on the left–right mirror of ``img``, its boxes and leans mapped back to ``img``."""
     from . import tta
@@ -403,7 +420,7 @@ def detect_mirrored(model: nn.Module, img: np.ndarray) -> tuple[np.ndarray, np.n
 
 
 def detect(model: nn.Module, image_bgr_uint8: np.ndarray, rotate90: bool = False, with_lean: bool = False,
-           mirror: bool = False) -> list[tuple]:
+           mirror: bool = False, proposals: int | None = None) -> list[tuple]:
     """Stalk boxes ``(x1, y1, x2, y2, score)`` in the image's pixels, best first; with ``with_lean``
     ``(x1, y1, x2, y2, score, lean)``, lean as in :mod:`phenocli.models.lean` (0 upright, +1
     down-right, −1 down-left; always 0 for a detector without lean classes).
@@ -412,13 +429,15 @@ def detect(model: nn.Module, image_bgr_uint8: np.ndarray, rotate90: bool = False
     turned 90° clockwise before detection (the paper's option, for detectors trained that way) and
     the boxes mapped back to the image as given (a turn swaps the diagonals, so leans flip sign).
     With ``mirror`` it also detects on the mirrored image and fuses the two (:func:`detect_mirrored`).
+    ``proposals`` caps the region proposals scored per image (:func:`proposals_limited`).
     """
     img = np.asarray(image_bgr_uint8)
     height = img.shape[0]
     if rotate90:
         img = rotate_cw(img)
     model.eval()
-    boxes, scores, leans = detect_mirrored(model, img) if mirror else one_pass(model, img)
+    with proposals_limited(model, proposals):
+        boxes, scores, leans = detect_mirrored(model, img) if mirror else one_pass(model, img)
     rows = np.concatenate([boxes, scores.reshape(-1, 1), leans.reshape(-1, 1).astype(np.float64)], axis=1)
     if rotate90:
         rows = unrotate_boxes(rows, height)

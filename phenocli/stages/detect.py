@@ -21,6 +21,9 @@ DEFAULTS = {
     "min_score": 0.5,           # keep boxes scoring at least this
     "mirror": False,            # also detect on the mirrored image and fuse (models/tta.py): fewer misses and
                                 # spurious boxes for twice the detection time
+    "proposals": 200,           # region proposals scored per image (the RPN's best after its NMS); 0 = the
+                                # weights file's own (1000 for the shipped detector). Fewer is faster, and on
+                                # the tuning rows 200 kept the recall and dropped a third of the false positives
     "threads": 1,               # CPU threads for the network (1 is fastest on a shared 2-core machine)
 }
 
@@ -33,6 +36,9 @@ def validate_params(p: dict) -> list[str]:
         errs.append("mirror must be true or false")
     if not isinstance(p.get("threads"), int) or p.get("threads") < 1:
         errs.append("threads must be a whole number >= 1")
+    v = p.get("proposals", 0)
+    if not isinstance(v, int) or isinstance(v, bool) or v < 0:
+        errs.append("proposals must be a whole number >= 0 (0: the weights file's own)")
     return errs
 
 
@@ -63,7 +69,7 @@ def detect_frame(model, image_bgr: np.ndarray, params: dict) -> list[Detection]:
     """Boxes (pixel edges, x2/y2 exclusive) with scores, best first, for one image."""
     from ..models.detector import detect
     boxes = detect(model, image_bgr, rotate90=bool(params.get("rotate90", False)), with_lean=True,
-                   mirror=bool(params.get("mirror", False)))
+                   mirror=bool(params.get("mirror", False)), proposals=int(params.get("proposals", 0)))
     keep = [b for b in boxes if b[4] >= params.get("min_score", 0.0)]
     return [Detection(k, float(x1), float(y1), float(x2), float(y2), float(s), lean=int(lean))
             for k, (x1, y1, x2, y2, s, lean) in enumerate(keep)]
