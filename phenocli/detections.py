@@ -72,13 +72,18 @@ def rasterize_polygons(polygons: list[list[float]], height: int, width: int) -> 
         with np.errstate(divide="ignore", invalid="ignore"):
             xs = xa[None] + (yc - ya[None]) * (xb - xa)[None] / (yb - ya)[None]
         xs = np.where(crosses, xs, np.nan)
-        xs.sort(axis=1)
-        inside = np.zeros((rows.size, width), bool)
-        cols = np.arange(width) + 0.5
-        for k in range(0, xs.shape[1] - 1, 2):
+        xs.sort(axis=1)       # each row's crossings first, NaN after them
+        # only the polygon's columns, and only as many crossing pairs as a row has: a stalk outline of
+        # hundreds of vertices crosses a row a few times
+        c0, c1 = max(0, int(np.floor(xa.min()))), min(width, int(np.ceil(xa.max())) + 1)
+        if c1 <= c0:
+            continue
+        inside = np.zeros((rows.size, c1 - c0), bool)
+        cols = np.arange(c0, c1) + 0.5
+        for k in range(0, int(crosses.sum(axis=1).max()) - 1, 2):
             a, b = xs[:, k:k + 1], xs[:, k + 1:k + 2]
             inside |= (cols[None] >= a) & (cols[None] < b)
-        out[rows] ^= inside
+        out[rows, c0:c1] ^= inside
     return out
 
 

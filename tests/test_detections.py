@@ -85,3 +85,25 @@ def test_csv_boxes(tmp_path):
     p.write_text("frame,x1,y1\nf1,1,2\n")
     with pytest.raises(PhenoError, match="missing column"):
         load_detections(p, {"f1"})
+
+
+def _even_odd(x: float, y: float, pts: np.ndarray) -> bool:
+    """Ray casting to +x, one point at a time: the plain definition the rasterizer must match."""
+    inside = False
+    for (xa, ya), (xb, yb) in zip(pts, np.roll(pts, -1, axis=0)):
+        if (ya <= y < yb) or (yb <= y < ya):
+            if x < xa + (y - ya) * (xb - xa) / (yb - ya):
+                inside = not inside
+    return inside
+
+
+def test_polygons_of_many_vertices_rasterize_as_ray_casting_says():
+    from phenocli.detections import rasterize_polygons
+    t = np.linspace(0, 2 * np.pi, 301)[:-1]
+    wavy = np.stack([50 + (20 + 6 * np.sin(7 * t)) * np.cos(t), 40 + (30 + 6 * np.sin(7 * t)) * np.sin(t)], 1)
+    star = np.array([[5, 5], [45, 70], [10, 60], [60, 20], [2, 50]], float)      # self-crossing
+    off = np.array([[-30, 70], [30, 66], [35, 95], [-10, 99]], float)           # partly outside the image
+    for shape in (wavy, star, off):
+        got = rasterize_polygons([shape.ravel().tolist()], 80, 100)
+        want = np.array([[_even_odd(i + 0.5, j + 0.5, shape) for i in range(100)] for j in range(80)])
+        assert got.sum() > 100 and (got == want).all()
