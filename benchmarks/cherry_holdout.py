@@ -33,19 +33,21 @@ from phenocli.training.engine import evaluate_detector, evaluate_segmenter, pred
 CHERRY = Path(__file__).resolve().parents[2] / "shared" / "data" / "trunks" / "cherry"
 
 
-def split_of(settings: dict, merge_gap: int | None = None) -> tuple:
+def split_of(settings: dict, merge_gap: int | None = None) -> dict:
     """What picks a training run's held-out samples: its data options and split (``merge_gap`` in
     place of its own merge gap when given)."""
-    gap = settings.get("merge_gap", 0) if merge_gap is None else merge_gap
-    return (settings.get("label"), settings.get("colour"), settings.get("tolerance", 0),
-            settings.get("min_area", 64), gap, settings["val_fraction"], settings["seed"])
+    return {"label": settings.get("label"), "colour": settings.get("colour"),
+            "tolerance": settings.get("tolerance", 0), "min_area": settings.get("min_area", 64),
+            "merge_gap": settings.get("merge_gap", 0) if merge_gap is None else merge_gap,
+            "val_fraction": settings["val_fraction"], "seed": settings["seed"]}
 
 
-def held_out(data: Path, split_key: tuple) -> list[dict]:
+def held_out(data: Path, split_key: dict) -> list[dict]:
     """The validation samples (with masks) of a training run whose :func:`split_of` is ``split_key``."""
-    label, colour, tolerance, min_area, gap, val_fraction, seed = split_key
-    ds = find_records(data, label=label, colour=colour, tolerance=tolerance, min_area=min_area, merge_gap=gap)
-    _, val = split(ds.records, val_fraction, seed)
+    k = split_key
+    ds = find_records(data, label=k["label"], colour=k["colour"], tolerance=k["tolerance"],
+                      min_area=k["min_area"], merge_gap=k["merge_gap"])
+    _, val = split(ds.records, k["val_fraction"], k["seed"])
     return [r.load(masks=True) for r in val]
 
 
@@ -108,7 +110,7 @@ def main(argv: list[str] | None = None) -> int:
     d = evaluate_detector(detector, det_samples, "cpu")
     print(f"detector {a.detector} (trained {dmeta['meta'].get('epochs_run')} epochs, merge gap "
           f"{dset.get('merge_gap', 0)} px): {len(det_samples)} held-out photos, {d['n_gt']} trunks "
-          f"at merge gap {det_split[4]} px")
+          f"at merge gap {det_split['merge_gap']} px")
     print(f"  P / R / F1 {d['precision']:.3f} / {d['recall']:.3f} / {d['f1']:.3f} at score "
           f"{d['score_threshold']:.2f}, AP50 {d['ap50']:.3f}")
 
@@ -117,7 +119,7 @@ def main(argv: list[str] | None = None) -> int:
     g = evaluate_segmenter(segmenter, snips, "cpu", sset.get("snip_height"), sset.get("snip_max_width"))
     print(f"segmenter {a.segmenter} (trained {smeta['meta'].get('epochs_run')} epochs, merge gap "
           f"{sset.get('merge_gap', 0)} px): {len(seg_samples)} held-out photos, {len(snips)} snips of "
-          f"labelled trunks at merge gap {seg_split[4]} px")
+          f"labelled trunks at merge gap {seg_split['merge_gap']} px")
     print(f"  trunk pixel IoU {g['iou']:.3f}  precision {g['precision']:.3f}  recall {g['recall']:.3f}")
 
     # the chain runs on the photos both models held out

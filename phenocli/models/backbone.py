@@ -26,6 +26,7 @@ from pathlib import Path
 import torch
 import torch.nn.functional as F
 from torch import nn
+from torch.nn.utils.fusion import fuse_conv_bn_weights
 
 # (expand ratio, kernel, stride of the first block, output channels, repeats) per stage of Lite0.
 # Lite keeps the first and last stages' repeats unscaled; for Lite0 (width = depth = 1.0) nothing scales.
@@ -233,13 +234,6 @@ def freeze_batchnorm(model: EfficientNetLite0) -> None:
     model.train(model.training)
 
 
-def _fold(conv: nn.Conv2d, bn: nn.BatchNorm2d) -> None:
-    # y = γ·(conv(x) − μ)/√(σ² + ε) + β  ==  conv'(x) + b'  with the scale folded into the weights
-    scale = bn.weight.detach() / torch.sqrt(bn.running_var + bn.eps)
-    conv.weight = nn.Parameter(conv.weight.detach() * scale.reshape(-1, 1, 1, 1), requires_grad=False)
-    conv.bias = nn.Parameter(bn.bias.detach() - bn.running_mean * scale, requires_grad=False)
-
-
 def fold_batchnorm(model: nn.Module) -> int:
     """Fold every batch-norm of each EfficientNetLite0 inside ``model`` into the conv before it,
     for inference; returns how many were folded.
@@ -261,9 +255,11 @@ def fold_batchnorm(model: nn.Module) -> int:
             if b.has_expand:
                 pairs.append((b, "_expand_conv", "_bn0"))
             pairs += [(b, "_depthwise_conv", "_bn1"), (b, "_project_conv", "_bn2")]
-        for owner, conv, bn in pairs:
-            _fold(getattr(owner, conv), getattr(owner, bn))
-            setattr(owner, bn, nn.Identity())
+        for owner, conv_name, bn_name in pairs:
+            conv, bn = getattr(owner, conv_name), getattr(owner, bn_name)
+            conv.weight, conv.bias = fuse_conv_bn_weights(conv.weight, conv.bias, bn.running_mean, bn.running_var,
+                                                          bn.eps, bn.weight, bn.bias)
+            setattr(owner, bn_name, nn.Identity())
             n += 1
         net.bn_folded = True
     return n

@@ -237,7 +237,8 @@ def measure_stalk(det: Detection, mask: np.ndarray | None, disparity: np.ndarray
     h, w = disparity.shape
     row = {c: math.nan for c in COLUMNS}
     row.update(det_id=det.det_id, score=det.score, x1=det.x1, y1=det.y1, x2=det.x2, y2=det.y2, n_axes=0)
-    full_region = mask if mask is not None and mask.any() else _box_core(det, (h, w))
+    has_mask = mask is not None and bool(mask.any())
+    full_region = mask if has_mask else _box_core(det, (h, w))
     # everything below but the occlusion test reads only the stalk's pixels: work in their bounding
     # window (2 px wider, so blobs touch its edge only where they touch the image's), in image coordinates
     y0, y1, x0, x1 = _window(full_region, margin=2)
@@ -270,7 +271,7 @@ def measure_stalk(det: Detection, mask: np.ndarray | None, disparity: np.ndarray
     u_ref = _centre_column(region, v_ref, 0.15 * cam.fy / z, (x0, y0)) if mask is not None else u_mid
     row["x_m"] = float(point_at_depth(u_ref, v_ref, z, cam.fx, cam.fy, cam.cx, cam.cy)[0])
 
-    if mask is None or not mask.any():
+    if not has_mask:
         row["status"] = "no_mask"
         return row
     if not p["measure_width"]:
