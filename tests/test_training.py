@@ -457,6 +457,33 @@ def test_train_writes_weights_and_checkpoint_then_resumes(tmp_path, stand_ins, k
     assert meta2["epochs_run"] == 3 and meta2["resumed"][0]["at_epoch"] == 3
 
 
+def test_keep_last_writes_the_final_epoch(tmp_path, stand_ins):
+    data = write_coco_folder(tmp_path / "scene", 3)
+    out = tmp_path / "last.pt"
+    kw = dict(batch_size=2, lr=0.01, device="cpu", progress=False, workers=0, seed=3, log=lambda m: None)
+    res = T.train_detector(data, out, epochs=3, keep="last", **kw)
+    ckpt = torch.load(str(out) + ".ckpt", weights_only=True)
+    saved = params_of(out)
+    for k, v in ckpt["model"].items():      # the file holds the last epoch's model, bit for bit
+        torch.testing.assert_close(saved[k], v, rtol=0, atol=0)
+    meta = torch.load(out, weights_only=True)["meta"]
+    assert meta["kept"] == "last" and meta["kept_epoch"] == 3 and res["kept_epoch"] == 3
+    assert meta["validation"]["ap50"] == pytest.approx(res["history"][-1]["ap50"])
+    assert res["ap50"] == pytest.approx(res["history"][-1]["ap50"])
+    # a finished run's checkpoint gives its last epoch's model without training any further
+    again = tmp_path / "again.pt"
+    res_again = T.train_detector(data, again, resume=str(out) + ".ckpt", keep="last", **kw)
+    assert res_again["kept_epoch"] == 3 and res_again["epochs_run"] == 3
+    for k, v in ckpt["model"].items():
+        torch.testing.assert_close(params_of(again)[k], v, rtol=0, atol=0)
+    # the default keeps the best epoch and says so
+    res_best = T.train_detector(data, tmp_path / "best.pt", epochs=1, **kw)
+    meta_best = torch.load(tmp_path / "best.pt", weights_only=True)["meta"]
+    assert meta_best["kept"] == "best" and meta_best["kept_epoch"] == res_best["best_epoch"] == 1
+    with pytest.raises(PhenoError, match="keep must be 'best' or 'last'"):
+        T.train_detector(data, tmp_path / "x.pt", epochs=1, keep="final", **kw)
+
+
 def test_resume_continues_exactly(tmp_path, stand_ins):
     data = write_coco_folder(tmp_path / "scene", 3)
     kw = dict(batch_size=1, lr=0.005, device="cpu", progress=False, workers=0, log=lambda m: None)

@@ -13,7 +13,9 @@ never moves old ones across. After every epoch the validation figures are printe
 ``OUT.ckpt`` is written (model, optimiser, schedule, epoch, best figure, best weights) from which
 ``resume`` continues exactly, and the best model so far is written to ``OUT`` with
 :func:`phenocli.models.weights.save_weights`, its meta recording the command line, the data, the
-image counts, the epochs and the validation figures.
+image counts, the epochs and the validation figures. ``keep="last"`` (``--keep last``) writes the
+latest epoch's model instead: when validation figures of the last epochs differ by less than
+their noise, the end of the learning-rate schedule is the better pick.
 
 Choices:
 
@@ -209,8 +211,10 @@ def _read_init(path, kind: str) -> tuple[dict, dict, str]:
 
 def _train(kind: str, data, out, *, epochs, batch_size, lr, device, resume, val_fraction, seed, config, image_size,
            progress, label, colour, tolerance, min_area, merge_gap, optimizer, weight_decay, workers, augment, amp,
-           pretrained, pad, max_width, score_threshold, log, init=None) -> dict:
+           pretrained, pad, max_width, score_threshold, log, init=None, keep: str = "best") -> dict:
     t_start = time.time()
+    if keep not in ("best", "last"):
+        raise PhenoError(None, f"keep must be 'best' or 'last', got {keep!r}")
     out = Path(out)
     ckpt_path = Path(str(out) + ".ckpt")
     dev = resolve_device(device)
@@ -299,6 +303,7 @@ def _train(kind: str, data, out, *, epochs, batch_size, lr, device, resume, val_
     scaler = torch.amp.GradScaler("cuda") if use_amp else None
 
     start, best, best_epoch, best_state, best_metrics, history, resumed = 0, None, None, None, None, [], []
+    kept_epoch, kept_metrics = None, None
     if ckpt is not None:
         model.load_state_dict(ckpt["model"])
         opt.load_state_dict(ckpt["optimizer"])
@@ -309,6 +314,7 @@ def _train(kind: str, data, out, *, epochs, batch_size, lr, device, resume, val_
         best, best_epoch, best_metrics = ckpt["best"], ckpt["best_epoch"], ckpt["best_metrics"]
         best_state = ckpt["best_state"] if ckpt["best_state"] is not None else _state_cpu(model)
         history = list(ckpt["history"])
+        kept_epoch, kept_metrics = best_epoch, best_metrics
         resumed = list(ckpt.get("resumed", [])) + [{"from": str(resume), "at_epoch": start + 1,
                                                    "command": list(sys.argv)}]
         if ckpt.get("val_names") != [r.name for r in val_recs]:
@@ -365,7 +371,8 @@ def _train(kind: str, data, out, *, epochs, batch_size, lr, device, resume, val_
                       "val_fraction": settings["val_fraction"]},
             "epochs": epochs, "epochs_run": last_epoch + 1, "complete": complete,
             "best_epoch": None if best_epoch is None else best_epoch + 1, "selected_by": select,
-            "validation": best_metrics, "history": history,
+            "kept": keep, "kept_epoch": None if kept_epoch is None else kept_epoch + 1,
+            "validation": kept_metrics, "history": history,
             "settings": {**settings, "schedule": "linear warm-up over epoch 1, then cosine to lr/100",
                          "augmentation": (asdict(aug_field) if aug_field is not None else None),
                          **({"snip_height": height, "snip_max_width": mw, "snip_pad": settings["pad"],
@@ -404,7 +411,12 @@ def _train(kind: str, data, out, *, epochs, batch_size, lr, device, resume, val_
         if improved:
             best, best_epoch, best_metrics = value, epoch, _plain(metrics)
             best_state = _state_cpu(model)
-        if improved and epoch < epochs - 1:   # the best so far is usable if training stops (the last: below)
+        if keep == "last":
+            kept_epoch, kept_metrics = epoch, _plain(metrics)
+        else:
+            kept_epoch, kept_metrics = best_epoch, best_metrics
+        # the model kept so far is usable if training stops (the last epoch's file: below)
+        if (improved or keep == "last") and epoch < epochs - 1:
             sha = _save_weights(out, model, kind, cfg_for_save, meta_now(epoch, False))
         _save_checkpoint(ckpt_path, {
             "format": "phenocli-train-checkpoint", "version": CHECKPOINT_VERSION, "kind": kind,
@@ -418,14 +430,21 @@ def _train(kind: str, data, out, *, epochs, batch_size, lr, device, resume, val_
             f"{'  (best)' if improved else ''}  {time.time() - t0:.1f} s")
 
     last = max(start, epochs) - 1
-    if best_state is not None:   # the final weights: the best epoch, with the whole run in its meta
+    if keep == "last":   # the final weights: the last epoch's, with the whole run in its meta
+        if history:
+            kept_epoch, kept_metrics = last, history[-1]
+            kept_metrics = {k: v for k, v in kept_metrics.items() if k not in ("epoch", "loss", "lr", "seconds")}
+        sha = _save_weights(out, model, kind, cfg_for_save, meta_now(last, True))
+    elif best_state is not None:   # the final weights: the best epoch, with the whole run in its meta
         current = _state_cpu(model)
         model.load_state_dict(best_state)
         sha = _save_weights(out, model, kind, cfg_for_save, meta_now(last, True))
         model.load_state_dict(current)
     log(f"{kind}: best epoch {None if best_epoch is None else best_epoch + 1} ({select} "
-        f"{(best_metrics or {}).get(select)}) → {out}")
-    return {**(best_metrics or {}), "best_epoch": None if best_epoch is None else best_epoch + 1,
+        f"{(best_metrics or {}).get(select)}); kept: {keep} epoch "
+        f"{None if kept_epoch is None else kept_epoch + 1} → {out}")
+    return {**(kept_metrics or {}), "best_epoch": None if best_epoch is None else best_epoch + 1,
+            "kept_epoch": None if kept_epoch is None else kept_epoch + 1,
             "epochs_run": last + 1, "weights": str(out), "checkpoint": str(ckpt_path), "sha256": sha,
             "train_images": len(train_recs), "val_images": len(val_recs), "history": history}
 
@@ -444,7 +463,7 @@ def train_detector(data, out, *, epochs: int | None = None, batch_size: int = 4,
                    colour=None, tolerance: int = 0, min_area: int = 64, merge_gap: int = 0,
                    optimizer: str | None = None, weight_decay: float | None = None, workers: int | None = None,
                    augment: bool = True, amp: bool = False, pretrained: bool = True,
-                   score_threshold: float | None = None, log=None, init=None) -> dict:
+                   score_threshold: float | None = None, log=None, init=None, keep: str = "best") -> dict:
     """Fine-tune the Faster R-CNN stalk detector on the labelled images under ``data``; write the
     best model (by validation AP50) to ``out`` and a checkpoint to ``out``.ckpt after every epoch.
 
@@ -454,7 +473,8 @@ def train_detector(data, out, *, epochs: int | None = None, batch_size: int = 4,
     the checkpoint's; without ``resume`` the default is 20, segmenter 30). ``init``: a weights file
     to start from instead of the ImageNet backbone (fine-tuning the shipped weights on your own
     labels); its architecture is kept, ``config`` may change settings that keep the tensors' shapes.
-    Returns the best epoch's validation figures (precision, recall, f1, ap50, ...) and where the
+    ``keep``: 'best' (the epoch with the best validation AP50) or 'last' (the final epoch).
+    Returns the kept epoch's validation figures (precision, recall, f1, ap50, ...) and where the
     files are. Raises PhenoError for bad data or settings.
     """
     return _train("detector", data, out, epochs=epochs, batch_size=batch_size, lr=lr, device=device, resume=resume,
@@ -462,7 +482,8 @@ def train_detector(data, out, *, epochs: int | None = None, batch_size: int = 4,
                   label=label, colour=colour, tolerance=tolerance, min_area=min_area, merge_gap=merge_gap,
                   optimizer=optimizer, weight_decay=weight_decay, workers=workers, augment=augment, amp=amp,
                   pretrained=pretrained,
-                  pad=None, max_width=None, score_threshold=score_threshold, log=log or _printer(progress), init=init)
+                  pad=None, max_width=None, score_threshold=score_threshold, log=log or _printer(progress), init=init,
+                  keep=keep)
 
 
 def train_segmenter(data, out, *, epochs: int | None = None, batch_size: int = 8, lr: float | None = None,
@@ -471,7 +492,7 @@ def train_segmenter(data, out, *, epochs: int | None = None, batch_size: int = 8
                     colour=None, tolerance: int = 0, min_area: int = 64, merge_gap: int = 0,
                     optimizer: str | None = None, weight_decay: float | None = None, workers: int | None = None,
                     augment: bool = True, amp: bool = False, pretrained: bool = True, pad: int = 4,
-                    max_width: int | None = None, log=None, init=None) -> dict:
+                    max_width: int | None = None, log=None, init=None, keep: str = "best") -> dict:
     """Fine-tune the FCN stalk segmenter on snips cut from the ground-truth boxes under ``data``
     (grown by ``pad`` px, each with its own object's mask; at their own size, or resized to
     ``image_size`` rows and at most ``max_width`` columns, default twice that); write the best model
@@ -482,7 +503,7 @@ def train_segmenter(data, out, *, epochs: int | None = None, batch_size: int = 8
                   label=label, colour=colour, tolerance=tolerance, min_area=min_area, merge_gap=merge_gap,
                   optimizer=optimizer, weight_decay=weight_decay, workers=workers, augment=augment, amp=amp,
                   pretrained=pretrained,
-                  pad=pad, max_width=max_width, score_threshold=None, log=log or _printer(progress), init=init)
+                  pad=pad, max_width=max_width, score_threshold=None, log=log or _printer(progress), init=init, keep=keep)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -543,12 +564,16 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--no-augment", action="store_true")
     ap.add_argument("--amp", action="store_true", help="mixed precision (CUDA)")
     ap.add_argument("--no-pretrained", action="store_true", help="do not load the ImageNet backbone")
+    ap.add_argument("--keep", choices=["best", "last"], default="best",
+                    help="which epoch's model OUT holds: the best on validation (AP50 / pixel IoU) or the "
+                         "last (the end of the learning-rate schedule)")
     ap.add_argument("-q", "--quiet", action="store_true", help="no progress bars")
     a = ap.parse_args(argv)
     kw = dict(lr=a.lr, device=a.device, resume=a.resume, val_fraction=a.val_fraction, seed=a.seed,
               image_size=a.image_size, progress=not a.quiet, label=a.label, colour=a.colour, tolerance=a.tolerance,
               min_area=a.min_area, merge_gap=a.merge_gap, optimizer=a.optimizer, weight_decay=a.weight_decay,
-              workers=a.workers, augment=not a.no_augment, amp=a.amp, pretrained=not a.no_pretrained, init=a.init)
+              workers=a.workers, augment=not a.no_augment, amp=a.amp, pretrained=not a.no_pretrained, init=a.init,
+              keep=a.keep)
     kw["epochs"] = a.epochs
     if a.batch_size is not None:
         kw["batch_size"] = a.batch_size
