@@ -14,8 +14,9 @@ few validation rows the settings that suppress hardest can score best by luck, a
 delete real stalks on more crowded rows. Prints the best combinations and the
 detector's current one. ``--write`` saves a copy of the weights whose config holds the best
 combination, with the grid's result in its meta (``tuning``). Use rows that are neither training
-nor evaluation rows: the shipped detector was tuned on seeds 2003 and 2004 and is evaluated on
-the example row (seed 2026) and seed 101.
+nor evaluation rows: the shipped detector was tuned on seeds 2003, 2004 and 3001-3012 (the
+count's tuning rows) and is evaluated on the example row (seed 2026), seed 101 and seeds
+1021-1040 and 4001-4012.
 """
 
 from __future__ import annotations
