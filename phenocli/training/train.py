@@ -303,7 +303,6 @@ def _train(kind: str, data, out, *, epochs, batch_size, lr, device, resume, val_
     scaler = torch.amp.GradScaler("cuda") if use_amp else None
 
     start, best, best_epoch, best_state, best_metrics, history, resumed = 0, None, None, None, None, [], []
-    kept_epoch, kept_metrics = None, None
     if ckpt is not None:
         model.load_state_dict(ckpt["model"])
         opt.load_state_dict(ckpt["optimizer"])
@@ -314,7 +313,6 @@ def _train(kind: str, data, out, *, epochs, batch_size, lr, device, resume, val_
         best, best_epoch, best_metrics = ckpt["best"], ckpt["best_epoch"], ckpt["best_metrics"]
         best_state = ckpt["best_state"] if ckpt["best_state"] is not None else _state_cpu(model)
         history = list(ckpt["history"])
-        kept_epoch, kept_metrics = best_epoch, best_metrics
         resumed = list(ckpt.get("resumed", [])) + [{"from": str(resume), "at_epoch": start + 1,
                                                    "command": list(sys.argv)}]
         if ckpt.get("val_names") != [r.name for r in val_recs]:
@@ -358,7 +356,16 @@ def _train(kind: str, data, out, *, epochs, batch_size, lr, device, resume, val_
     if n_workers is None:   # decoding JPEGs keeps a GPU waiting; on a CPU the model is the slow part
         n_workers = min(4, max((os.cpu_count() or 1) - 1, 0)) if dev.type == "cuda" else 0
 
+    def kept() -> tuple[int | None, dict | None]:
+        """(0-based epoch, validation figures) of the model ``out`` holds: the best epoch's, or
+        with keep='last' the latest's (its history row without the training columns)."""
+        if keep == "best" or not history:
+            return best_epoch, best_metrics
+        row = history[-1]
+        return row["epoch"] - 1, {k: v for k, v in row.items() if k not in ("epoch", "loss", "lr", "seconds")}
+
     def meta_now(last_epoch: int, complete: bool) -> dict:
+        kept_epoch, kept_metrics = kept()
         return _plain({
             "kind": kind, "command": list(sys.argv), "phenocli": __version__, "torch": torch.__version__,
             "data": [str(Path(d).resolve()) for d in (data if isinstance(data, (list, tuple)) else [data])],
@@ -411,10 +418,6 @@ def _train(kind: str, data, out, *, epochs, batch_size, lr, device, resume, val_
         if improved:
             best, best_epoch, best_metrics = value, epoch, _plain(metrics)
             best_state = _state_cpu(model)
-        if keep == "last":
-            kept_epoch, kept_metrics = epoch, _plain(metrics)
-        else:
-            kept_epoch, kept_metrics = best_epoch, best_metrics
         # the model kept so far is usable if training stops (the last epoch's file: below)
         if (improved or keep == "last") and epoch < epochs - 1:
             sha = _save_weights(out, model, kind, cfg_for_save, meta_now(epoch, False))
@@ -431,15 +434,13 @@ def _train(kind: str, data, out, *, epochs, batch_size, lr, device, resume, val_
 
     last = max(start, epochs) - 1
     if keep == "last":   # the final weights: the last epoch's, with the whole run in its meta
-        if history:
-            kept_epoch, kept_metrics = last, history[-1]
-            kept_metrics = {k: v for k, v in kept_metrics.items() if k not in ("epoch", "loss", "lr", "seconds")}
         sha = _save_weights(out, model, kind, cfg_for_save, meta_now(last, True))
     elif best_state is not None:   # the final weights: the best epoch, with the whole run in its meta
         current = _state_cpu(model)
         model.load_state_dict(best_state)
         sha = _save_weights(out, model, kind, cfg_for_save, meta_now(last, True))
         model.load_state_dict(current)
+    kept_epoch, kept_metrics = kept()
     log(f"{kind}: best epoch {None if best_epoch is None else best_epoch + 1} ({select} "
         f"{(best_metrics or {}).get(select)}); kept: {keep} epoch "
         f"{None if kept_epoch is None else kept_epoch + 1} → {out}")
