@@ -8,7 +8,9 @@ with band NMS switched off and a low score floor; every combination of score thr
 fraction and band IoU threshold is then applied to those raw boxes as the detect stage would
 (band NMS per pass, the two passes fused, the score threshold, band NMS) and scored (P/R/F1 at
 IoU 0.5 against the true boxes). ``--no-mirror`` tunes for a single pass; ``--proposals N`` scores
-N region proposals per image, as the detect stage's ``proposals`` setting does. Only band settings that
+N region proposals per image, as the detect stage's ``proposals`` setting does; ``--image-size N``
+runs the detector at shorter side N px inside the model instead of its file's ``min_size`` (the
+longer-side cap scaled to match), and ``--write`` then stores that size. Only band settings that
 keep at least ``--min-ceiling`` (0.98) of the *true* boxes through band NMS are admitted: on a
 few validation rows the settings that suppress hardest can score best by luck, and they then
 delete real stalks on more crowded rows. Prints the best combinations and the
@@ -42,6 +44,19 @@ from phenocli.models.weights import load_weights, save_weights  # noqa: E402
 SCORES = (0.4, 0.5, 0.6, 0.7, 0.8, 0.85, 0.9)
 FRACTIONS = (0.25, 0.3, 0.35, 0.4, 0.45)
 THRESHOLDS = (0.2, 0.25, 0.3, 0.35, 0.4, 0.5)
+
+
+def sized_config(config: dict, image_size: int) -> dict:
+    """The detector config with its internal resize at shorter side ``image_size`` px, the
+    longer-side cap ``max_size`` scaled by the same factor (so a 4:3 frame is not capped back)."""
+    factor = image_size / float(config["min_size"])
+    return dict(config, min_size=int(image_size), max_size=int(round(config["max_size"] * factor)))
+
+
+def set_image_size(model, config: dict) -> None:
+    """Make ``model`` resize its input as ``config`` (min_size, max_size) says."""
+    model.transform.min_size = (int(config["min_size"]),)
+    model.transform.max_size = int(config["max_size"])
 
 
 def raw_boxes(model, frames, mirror: bool) -> list[tuple]:
@@ -86,6 +101,8 @@ def main() -> int:
                     help="region proposals scored per image, as the detect stage's `proposals` (0: the weights' own)")
     ap.add_argument("--min-ceiling", type=float, default=0.98,
                     help="admit band settings that keep at least this share of the true boxes")
+    ap.add_argument("--image-size", type=int, default=0,
+                    help="shorter image side inside the model, px (default: the file's min_size)")
     args = ap.parse_args()
     torch.set_num_threads(2)
     model, info = load_weights(args.detector, "detector")
@@ -93,13 +110,18 @@ def main() -> int:
     if not isinstance(model.roi_heads, LeanRoIHeads):
         print(f"{args.detector}: not a lean-class detector (nothing to tune here)", file=sys.stderr)
         return 2
+    c = dict(info["config"])
+    if args.image_size:
+        c = sized_config(c, args.image_size)
+        set_image_size(model, c)
     frames = [f for s in args.scenes for f in truth_frames(s)]
     print(f"{len(frames)} frames, {sum(len(f[1]) for f in frames)} true stalks, from "
           f"{', '.join(str(s) for s in args.scenes)}")
     with proposals_limited(model, args.proposals):
         raw = raw_boxes(model, frames, mirror=not args.no_mirror)
     print(f"detection: {'one pass' if args.no_mirror else 'image and mirror, fused (detect.mirror: true)'}, "
-          f"{args.proposals or model.rpn._post_nms_top_n['testing']} proposals per image")
+          f"{args.proposals or model.rpn._post_nms_top_n['testing']} proposals per image, "
+          f"shorter side {c['min_size']} px inside the model")
     ceilings = {(f, t): band_ceiling(frames, t, f) for f, t in itertools.product(FRACTIONS, THRESHOLDS)}
     admitted = {k for k, v in ceilings.items() if v >= args.min_ceiling}
     print(f"band settings keeping >= {args.min_ceiling:.0%} of the true boxes: "
@@ -116,7 +138,6 @@ def main() -> int:
     for g in grid[:10]:
         print(f"  score {g['score_thresh']:.2f}  fraction {g['band_fraction']:.2f}  band IoU {g['band_nms_thresh']:.2f}:"
               f"  {g['precision']:.3f} / {g['recall']:.3f} / {g['f1']:.3f}   (true boxes kept {g['true_box_ceiling']:.3f})")
-    c = info["config"]
     p, r, f1 = score(raw, c["box_score_thresh"], c["band_fraction"], c["band_nms_thresh"])
     print(f"current (score {c['box_score_thresh']}, fraction {c['band_fraction']}, band IoU {c['band_nms_thresh']}): "
           f"{p:.3f} / {r:.3f} / {f1:.3f}")
