@@ -10,7 +10,7 @@ fraction and band IoU threshold is then applied to those raw boxes as the detect
 IoU 0.5 against the true boxes). ``--no-mirror`` tunes for a single pass; ``--proposals N`` scores
 N region proposals per image, as the detect stage's ``proposals`` setting does; ``--image-size N``
 runs the detector at shorter side N px inside the model instead of its file's ``min_size`` (the
-longer-side cap scaled to match), and ``--write`` then stores that size. Only band settings that
+longer-side cap set as ``phenocli train --image-size`` sets it), and ``--write`` then stores that size. Only band settings that
 keep at least ``--min-ceiling`` (0.98) of the *true* boxes through band NMS are admitted: on a
 few validation rows the settings that suppress hardest can score best by luck, and they then
 delete real stalks on more crowded rows. Prints the best combinations and the
@@ -40,6 +40,7 @@ from phenocli.models.detector import LeanRoIHeads, final_nms_off, mirrored_pass,
 from phenocli.models import tta  # noqa: E402
 from phenocli.models.lean import band_nms  # noqa: E402
 from phenocli.models.weights import load_weights, save_weights  # noqa: E402
+from phenocli.training.train import detector_config  # noqa: E402
 
 SCORES = (0.4, 0.5, 0.6, 0.7, 0.8, 0.85, 0.9)
 FRACTIONS = (0.25, 0.3, 0.35, 0.4, 0.45)
@@ -47,10 +48,9 @@ THRESHOLDS = (0.2, 0.25, 0.3, 0.35, 0.4, 0.5)
 
 
 def sized_config(config: dict, image_size: int) -> dict:
-    """The detector config with its internal resize at shorter side ``image_size`` px, the
-    longer-side cap ``max_size`` scaled by the same factor (so a 4:3 frame is not capped back)."""
-    factor = image_size / float(config["min_size"])
-    return dict(config, min_size=int(image_size), max_size=int(round(config["max_size"] * factor)))
+    """The detector config with its internal resize at shorter side ``image_size`` px and the
+    longer-side cap that ``phenocli train --image-size`` gives it (so a 4:3 frame is not capped back)."""
+    return detector_config({k: v for k, v in config.items() if k != "max_size"}, image_size)
 
 
 def set_image_size(model, config: dict) -> None:
