@@ -136,3 +136,17 @@ def test_a_camera_facing_right_of_travel_places_views_backwards():
     assert right["row_stalks"]["position_m"].to_numpy() == pytest.approx(left["row_stalks"]["position_m"].to_numpy())
     wrong = count(flipped, frames, None, FX, CX, B, {})
     assert len(wrong["row_stalks"]) > len(left["row_stalks"])  # views no longer meet
+
+
+def test_a_view_whose_width_was_left_out_for_its_score_still_places_the_stalk():
+    # three views of one stalk: two seen in full (one of them left unmeasured for a low score) and a
+    # partly hidden one whose centre is 2 cm off; the position is the mean of the two full views
+    obs = pd.DataFrame({"frame": ["a", "b", "c"], "world_x_m": [1.000, 1.004, 1.020], "depth_m": [0.7, 0.7, 0.7],
+                        "width_mm": [15.0, np.nan, np.nan]})
+    full = np.array([True, True, False])
+    tracks, _ = merge_views(obs, 0.03, 0.08, full)
+    assert len(tracks) == 1
+    assert tracks.loc[0, "position_m"] == pytest.approx(1.002)
+    assert tracks.loc[0, "width_mm"] == pytest.approx(15.0)       # the median of measured widths only
+    tracks, _ = merge_views(obs, 0.03, 0.08)                       # default: views with a width
+    assert tracks.loc[0, "position_m"] == pytest.approx(1.000)

@@ -118,3 +118,16 @@ def test_row_medians_equal_numpys_median_to_the_bit():
     region[5:9, 40:49] = True
     assert _window(region, margin=2) == (3, 11, 38, 50)     # clipped at the right edge
     assert _window(np.zeros((30, 50), bool), margin=2) == (0, 30, 0, 50)
+
+
+
+def test_low_scoring_detection_is_located_but_its_width_left_out():
+    disp, mask, det = scene(diameter_m=0.02)
+    det.score = 0.9
+    (row,), _ = measure_frame([with_mask(det, mask)], disp, CAM, {"min_score": 0.95})
+    assert row["status"] == "low_score"
+    assert math.isnan(row["width_mm"]) and math.isnan(row["width_px"])
+    assert row["depth_m"] == pytest.approx(0.99, abs=0.005)   # still located, so the count keeps it
+    assert row["x_m"] == pytest.approx(0.0, abs=0.003)
+    (row,), _ = measure_frame([with_mask(det, mask)], disp, CAM, {"min_score": 0.9})
+    assert row["status"] == "ok" and row["width_mm"] == pytest.approx(20.0, abs=0.5)

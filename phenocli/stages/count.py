@@ -121,12 +121,15 @@ def frame_table(stalks: pd.DataFrame, frames: pd.DataFrame, fx: float, cx: float
     return pd.DataFrame(out, columns=FRAME_COLUMNS)
 
 
-def merge_views(obs: pd.DataFrame, tol_m: float, depth_tol_m: float) -> tuple[pd.DataFrame, np.ndarray]:
+def merge_views(obs: pd.DataFrame, tol_m: float, depth_tol_m: float,
+                full_view: np.ndarray | None = None) -> tuple[pd.DataFrame, np.ndarray]:
     """Group observations (frame, world_x_m, depth_m, width_mm) of the same physical stalk.
 
     Greedy in order along the row: an observation joins the nearest open group within the tolerances
-    that has no observation from the same frame (one frame never sees one stalk twice). Returns the
-    groups (TRACK_COLUMNS) and, per observation, its group's id.
+    that has no observation from the same frame (one frame never sees one stalk twice). A group's
+    position is the mean of its views seen in full (``full_view``; default: those with a width) where it
+    has any. Returns the groups (TRACK_COLUMNS, position and depth in m, width in mm) and, per
+    observation, its group's id.
     """
     order = np.argsort(obs["world_x_m"].to_numpy(), kind="stable")
     xs, zs = obs["world_x_m"].to_numpy(), obs["depth_m"].to_numpy()
@@ -150,14 +153,16 @@ def merge_views(obs: pd.DataFrame, tol_m: float, depth_tol_m: float) -> tuple[pd
         best["z"] = float(np.mean(zs[best["members"]]))
     rows = []
     widths = obs["width_mm"].to_numpy() if "width_mm" in obs else np.full(len(obs), np.nan)
+    if full_view is None:
+        full_view = np.isfinite(widths)
     for gid, g in enumerate(sorted(groups, key=lambda g: g["x"])):
         m = g["members"]
         label[m] = gid
         wv = widths[m]
-        full = np.isfinite(wv)
+        full = full_view[m]
         # views measured in full locate the stalk best: a partly hidden view's centre is off to one side
         x = float(np.mean(xs[np.asarray(m)[full]])) if full.any() else g["x"]
-        wv = wv[full]
+        wv = wv[np.isfinite(wv)]
         rows.append({"row_stalk_id": gid, "position_m": x, "depth_m": g["z"], "n_views": len(m),
                      "width_mm": float(np.median(wv)) if wv.size else math.nan,
                      "frames": ";".join(sorted(map(str, g["frames"])))})
@@ -233,7 +238,9 @@ def count(stalks: pd.DataFrame, frames: pd.DataFrame, plots: pd.DataFrame | None
     obs["world_x_m"] = obs["frame"].map(pos) + sign * obs["x_m"]
     obs = obs[obs["world_x_m"].notna()].reset_index(drop=True)
     width = obs["width_mm"].where(obs["status"] == "ok")
-    tracks, _ = merge_views(obs.assign(width_mm=width), p["merge_tol_m"], p["merge_depth_tol_m"])
+    # a width left out for a low score was still a view in full, which locates the stalk best
+    full = obs["status"].isin(["ok", "low_score"]).to_numpy() if "status" in obs else None
+    tracks, _ = merge_views(obs.assign(width_mm=width), p["merge_tol_m"], p["merge_depth_tol_m"], full)
     result["row_stalks"] = tracks
     if plots is None:
         lo, hi = ft["start_m"].min(), ft["end_m"].max()

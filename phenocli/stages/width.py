@@ -25,6 +25,7 @@ DEFAULTS = {
     "max_axis_angle_deg": 30.0, # drop minor axes steeper than this from horizontal
     "min_blob_px": 20,          # ignore mask blobs smaller than this
     "measure_width": True,      # false: only locate stalks (depth, position), as counting needs
+    "min_score": 0.0,           # leave out the widths of detections scoring below this (the least reliable ones)
     "min_valid_fraction": 0.2,  # need valid disparity on at least this share of the stalk's pixels
     "occlusion_margin_px": 1.5, # an axis end next to something nearer by this much disparity (px) ...
     "occlusion_margin_rel": 0.03, # ... or by this share of the stalk's disparity, whichever is more, is occluded
@@ -46,6 +47,8 @@ STATUSES = {
     "shared_axis": "the width axis is the one a higher-scoring detection measured: the pixels at the set height "
                    "are one stalk's, and this box's stalk is hidden there",
     "not_measured": "width measurement switched off (measure_width: false)",
+    "low_score": "measured in full, but the detection scores below width.min_score, so its width is left out "
+                 "(it is still located and counted)",
 }
 
 COLUMNS = ["frame", "stalk_id", "det_id", "score", "x1", "y1", "x2", "y2", "width_px", "width_mm",
@@ -352,6 +355,7 @@ def measure_frame(detections: list[Detection], disparity: np.ndarray, cam, param
         r["stalk_id"] = k
         rows.append(r)
     drop_shared_axes(rows)
+    drop_low_scores(rows, p["min_score"])
     return rows, plane
 
 
@@ -370,6 +374,18 @@ def _axes_coincide(a: dict, b: dict) -> bool:
     la, lb = ax[1] - ax[0], bx[1] - bx[0]
     dy = abs(0.5 * (a["axis_y1"] + a["axis_y2"]) - 0.5 * (b["axis_y1"] + b["axis_y2"]))
     return overlap >= 0.5 * min(la, lb) and dy <= max(3.0, 1.5 * max(la, lb))
+
+
+def drop_low_scores(rows: list[dict], min_score: float) -> None:
+    """Blank the width of every ``ok`` row scoring below ``min_score`` and give it status ``low_score``.
+
+    Run after ``drop_shared_axes`` so that a low-scoring box still loses a shared axis to a better one
+    first. The row keeps its depth and position, and the count still treats it as a view seen in full.
+    Changes ``rows`` in place.
+    """
+    for r in rows:
+        if r["status"] == "ok" and r["score"] < min_score:
+            r.update({f: math.nan for f in AXIS_FIELDS}, status="low_score")
 
 
 def drop_shared_axes(rows: list[dict]) -> None:
