@@ -20,7 +20,7 @@ stages:
       height_tol_cm: 2.5       # band of mask rows used: height_cm ± this
       method: tangent          # tangent = viewing-ray diameter (corrects off-axis widening); paper = px·Z/f
       max_axis_angle_deg: 30   # drop ellipse minor axes steeper than this from horizontal
-      min_score: 0.95          # boxes scoring below this are located and counted, not measured (status low_score)
+      min_score: 0.95          # widths of boxes scoring below this are left out (status low_score); still counted
   - count:
       merge_tol_m: 0.03        # views of one stalk in overlapping frames agree this closely along the row
       same_frame_tol_m: 0      # > 0: two boxes of one frame closer than this along the row (and 1 cm in depth) are

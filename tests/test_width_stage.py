@@ -120,7 +120,6 @@ def test_row_medians_equal_numpys_median_to_the_bit():
     assert _window(np.zeros((30, 50), bool), margin=2) == (0, 30, 0, 50)
 
 
-
 def test_low_scoring_detection_is_located_but_its_width_left_out():
     disp, mask, det = scene(diameter_m=0.02)
     det.score = 0.9

@@ -13,6 +13,8 @@ import math
 import numpy as np
 import pandas as pd
 
+from .width import FULL_VIEW_STATUSES
+
 DEFAULTS = {
     "merge_tol_m": 0.03,        # two views of one stalk agree this closely along the row (metres)
     "merge_depth_tol_m": 0.08,  # ... and in depth (metres)
@@ -238,8 +240,7 @@ def count(stalks: pd.DataFrame, frames: pd.DataFrame, plots: pd.DataFrame | None
     obs["world_x_m"] = obs["frame"].map(pos) + sign * obs["x_m"]
     obs = obs[obs["world_x_m"].notna()].reset_index(drop=True)
     width = obs["width_mm"].where(obs["status"] == "ok")
-    # a width left out for a low score was still a view in full, which locates the stalk best
-    full = obs["status"].isin(["ok", "low_score"]).to_numpy() if "status" in obs else None
+    full = obs["status"].isin(FULL_VIEW_STATUSES).to_numpy()   # includes widths left out for a low score
     tracks, _ = merge_views(obs.assign(width_mm=width), p["merge_tol_m"], p["merge_depth_tol_m"], full)
     result["row_stalks"] = tracks
     if plots is None:

@@ -51,6 +51,9 @@ STATUSES = {
                  "(it is still located and counted)",
 }
 
+# rows whose axis at the set height was seen whole (the count places a stalk by these views)
+FULL_VIEW_STATUSES = ("ok", "low_score")
+
 COLUMNS = ["frame", "stalk_id", "det_id", "score", "x1", "y1", "x2", "y2", "width_px", "width_mm",
            "width_mm_paper", "depth_m", "x_m", "height_cm", "axis_angle_deg", "axis_x1", "axis_y1",
            "axis_x2", "axis_y2", "n_axes", "status"]
