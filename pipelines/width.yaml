@@ -13,6 +13,7 @@ stages:
       rotate90: false          # detect on the image turned 90° clockwise (the paper's option)
       mirror: false            # true: also detect on the mirrored image and fuse the two (2x the time)
       proposals: 200           # region proposals scored per frame; 0 = the weights file's own (1000)
+      image_size: 0            # shorter image side inside the detector, px; 0 = the weights file's own (560)
   - segment:                # masks for boxes that have none
       weights: ""              # empty = the shipped weights/segmenter.pt (or --segmenter FILE)
   - width:

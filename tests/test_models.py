@@ -235,6 +235,27 @@ def test_proposals_cap_what_the_rpn_passes_on_and_the_setting_comes_back():
     assert model.rpn._post_nms_top_n["testing"] == 100
 
 
+def test_image_size_resizes_inside_and_the_sizes_come_back():
+    from phenocli.models.detector import resized_input
+    torch.manual_seed(0)
+    model = build_detector({**TINY_DET, "box_score_thresh": 0.0}, pretrained_backbone=False).eval()
+    seen = []
+    hook = model.backbone.register_forward_hook(lambda m, i, out: seen.append(tuple(i[0].shape[-2:])))
+    img = np.random.default_rng(0).integers(0, 255, (96, 128, 3), dtype=np.uint8)
+    boxes = detect(model, img, image_size=48)
+    detect(model, img)
+    hook.remove()
+    # 96x128 resized to shorter side 48 is 48x64 (padded to the FPN's stride 32: 64x64); at the
+    # weights' own 96 it stays 96x128
+    assert seen == [(64, 64), (96, 128)]
+    assert np.asarray([b[:4] for b in boxes]).max(initial=0) <= 128    # boxes in the image's own pixels
+    assert model.transform.min_size == (96,) and model.transform.max_size == 128
+    with pytest.raises(RuntimeError), resized_input(model, 72):
+        assert model.transform.min_size == (72,) and model.transform.max_size == 96   # the cap scales too
+        raise RuntimeError("inside")
+    assert model.transform.min_size == (96,) and model.transform.max_size == 128
+
+
 def _bright_box(t: torch.Tensor) -> list[float]:
     """Edge-coordinate box (x1, y1, x2, y2) of the pixels brighter than 0.5 in a 3×H×W tensor."""
     ys, xs = torch.nonzero(t[0] > 0.5, as_tuple=True)

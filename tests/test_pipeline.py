@@ -25,7 +25,7 @@ def test_template_lists_every_default_and_is_itself_valid(tmp_path):
 
 def test_all_errors_reported_at_once():
     doc = {"stages": [{"disparty": {}}, {"width": {"heigth_cm": 30, "method": "guess", "max_axis_angle_deg": "x"}},
-                      {"detect": {"proposals": -3, "threads": -1}}, {"segment": {"threads": 1.5}},
+                      {"detect": {"proposals": -3, "threads": -1, "image_size": 8}}, {"segment": {"threads": 1.5}},
                       {"count": {"merge_tol_m": -1, "same_frame_tol_m": -0.01}}], "colour": 1}
     with pytest.raises(PhenoError) as e:
         pipeline_from_dict(doc, "bad.yaml")
@@ -37,12 +37,13 @@ def test_all_errors_reported_at_once():
                  "merge_tol_m must be > 0",
                  "same_frame_tol_m must be >= 0",
                  "proposals must be a whole number >= 0",
+                 "image_size must be 0 (the weights file's own) or a whole number of px >= 32",
                  "threads must be a whole number >= 0 (0: one per core)",
                  "unknown top-level key 'colour'"):
         assert part in msg
     assert msg.startswith("bad.yaml: invalid pipeline")
     assert msg.count("threads must be") == 2                   # detect's and segment's
-    pipeline_from_dict({"stages": [{"detect": {"threads": 0}}, {"segment": {"threads": 2}}]}, "ok.yaml")
+    pipeline_from_dict({"stages": [{"detect": {"threads": 0, "image_size": 480}}, {"segment": {"threads": 2}}]}, "ok.yaml")
 
 
 def test_overrides_and_stage_order():

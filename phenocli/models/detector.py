@@ -414,6 +414,24 @@ def proposals_limited(model: nn.Module, proposals: int | None) -> Iterator[None]
         counts["testing"] = saved
 
 
+@contextmanager
+def resized_input(model: nn.Module, image_size: int | None) -> Iterator[None]:
+    """Within the block the detector resizes each image to shorter side ``image_size`` px inside
+    (None or 0: the weights' own ``min_size``), its longer-side cap scaled by the same factor so a
+    frame is not capped back. The model's own sizes are restored on leaving, also after an error."""
+    if not image_size:
+        yield
+        return
+    t = model.transform
+    saved = (t.min_size, t.max_size)
+    t.min_size = (int(image_size),)
+    t.max_size = int(round(saved[1] * int(image_size) / saved[0][0]))
+    try:
+        yield
+    finally:
+        t.min_size, t.max_size = saved
+
+
 def mirrored_pass(model: nn.Module, img: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """:func:`one_pass` on the left–right mirror of ``img``, its boxes and leans mapped back to ``img``."""
     from . import tta
@@ -442,7 +460,7 @@ def detect_mirrored(model: nn.Module, img: np.ndarray) -> tuple[np.ndarray, np.n
 
 
 def detect(model: nn.Module, image_bgr_uint8: np.ndarray, rotate90: bool = False, with_lean: bool = False,
-           mirror: bool = False, proposals: int | None = None) -> list[tuple]:
+           mirror: bool = False, proposals: int | None = None, image_size: int | None = None) -> list[tuple]:
     """Stalk boxes ``(x1, y1, x2, y2, score)`` in the image's pixels, best first; with ``with_lean``
     ``(x1, y1, x2, y2, score, lean)``, lean as in :mod:`phenocli.models.lean` (0 upright, +1
     down-right, −1 down-left; always 0 for a detector without lean classes).
@@ -451,14 +469,15 @@ def detect(model: nn.Module, image_bgr_uint8: np.ndarray, rotate90: bool = False
     turned 90° clockwise before detection (the paper's option, for detectors trained that way) and
     the boxes mapped back to the image as given (a turn swaps the diagonals, so leans flip sign).
     With ``mirror`` it also detects on the mirrored image and fuses the two (:func:`detect_mirrored`).
-    ``proposals`` caps the region proposals scored per image (:func:`proposals_limited`).
+    ``proposals`` caps the region proposals scored per image (:func:`proposals_limited`);
+    ``image_size`` overrides the shorter side it resizes images to inside (:func:`resized_input`).
     """
     img = np.asarray(image_bgr_uint8)
     height = img.shape[0]
     if rotate90:
         img = rotate_cw(img)
     model.eval()
-    with proposals_limited(model, proposals):
+    with proposals_limited(model, proposals), resized_input(model, image_size):
         boxes, scores, leans = detect_mirrored(model, img) if mirror else one_pass(model, img)
     rows = np.concatenate([boxes, scores.reshape(-1, 1), leans.reshape(-1, 1).astype(np.float64)], axis=1)
     if rotate90:

@@ -24,6 +24,9 @@ DEFAULTS = {
     "proposals": 200,           # region proposals scored per image (the RPN's best after its NMS); 0 = the
                                 # weights file's own (1000 for the shipped detector). Fewer is faster, and on
                                 # the tuning rows 200 kept the recall and dropped a third of the false positives
+    "image_size": 0,            # shorter image side inside the network, px; 0 = the weights file's own (560
+                                # for the shipped detector; 480 is about 0.03 s a frame faster, F1 0.012
+                                # lower on the tuning rows)
     "threads": 0,               # CPU threads for the network; 0 = the process's own (torch: one per core, or
                                 # OMP_NUM_THREADS). Set 1 when several runs share the machine
 }
@@ -39,6 +42,9 @@ def validate_params(p: dict) -> list[str]:
     v = p.get("proposals", 0)
     if not isinstance(v, int) or isinstance(v, bool) or v < 0:
         errs.append("proposals must be a whole number >= 0 (0: the weights file's own)")
+    v = p.get("image_size", 0)
+    if not isinstance(v, int) or isinstance(v, bool) or v < 0 or 0 < v < 32:
+        errs.append("image_size must be 0 (the weights file's own) or a whole number of px >= 32")
     return errs
 
 
@@ -77,7 +83,8 @@ def detect_frame(model, image_bgr: np.ndarray, params: dict) -> list[Detection]:
     """Boxes (pixel edges, x2/y2 exclusive) with scores, best first, for one image."""
     from ..models.detector import detect
     boxes = detect(model, image_bgr, rotate90=bool(params.get("rotate90", False)), with_lean=True,
-                   mirror=bool(params.get("mirror", False)), proposals=int(params.get("proposals", 0)))
+                   mirror=bool(params.get("mirror", False)), proposals=int(params.get("proposals", 0)),
+                   image_size=int(params.get("image_size", 0)))
     keep = [b for b in boxes if b[4] >= params.get("min_score", 0.0)]
     return [Detection(k, float(x1), float(y1), float(x2), float(y2), float(s), lean=int(lean))
             for k, (x1, y1, x2, y2, s, lean) in enumerate(keep)]
