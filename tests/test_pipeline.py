@@ -37,13 +37,15 @@ def test_all_errors_reported_at_once():
                  "merge_tol_m must be > 0",
                  "same_frame_tol_m must be >= 0",
                  "proposals must be a whole number >= 0",
-                 "image_size must be 0 (the weights file's own) or a whole number of px >= 32",
+                 "image_size must be 0 (the weights file's own) or a whole number of px in 32..4096",
                  "threads must be a whole number >= 0 (0: one per core)",
                  "unknown top-level key 'colour'"):
         assert part in msg
     assert msg.startswith("bad.yaml: invalid pipeline")
     assert msg.count("threads must be") == 2                   # detect's and segment's
     pipeline_from_dict({"stages": [{"detect": {"threads": 0, "image_size": 480}}, {"segment": {"threads": 2}}]}, "ok.yaml")
+    with pytest.raises(PhenoError, match="image_size must be"):
+        pipeline_from_dict({"stages": [{"detect": {"image_size": 5000}}]}, "big.yaml")   # training's limit too
 
 
 def test_overrides_and_stage_order():

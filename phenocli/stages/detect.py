@@ -43,8 +43,8 @@ def validate_params(p: dict) -> list[str]:
     if not isinstance(v, int) or isinstance(v, bool) or v < 0:
         errs.append("proposals must be a whole number >= 0 (0: the weights file's own)")
     v = p.get("image_size", 0)
-    if not isinstance(v, int) or isinstance(v, bool) or v < 0 or 0 < v < 32:
-        errs.append("image_size must be 0 (the weights file's own) or a whole number of px >= 32")
+    if not isinstance(v, int) or isinstance(v, bool) or v < 0 or 0 < v < 32 or v > 4096:
+        errs.append("image_size must be 0 (the weights file's own) or a whole number of px in 32..4096")
     return errs
 
 
