@@ -414,6 +414,12 @@ def proposals_limited(model: nn.Module, proposals: int | None) -> Iterator[None]
         counts["testing"] = saved
 
 
+def scaled_max_size(min_size: int, max_size: int, image_size: int) -> int:
+    """The longer-side cap, px, for shorter side ``image_size`` that keeps ``max_size``'s ratio to
+    ``min_size`` (never below ``image_size``), so a frame resized to the new size is not capped back."""
+    return max(int(image_size), int(round(max_size * int(image_size) / min_size)))
+
+
 @contextmanager
 def resized_input(model: nn.Module, image_size: int | None) -> Iterator[None]:
     """Within the block the detector resizes each image to shorter side ``image_size`` px inside
@@ -425,7 +431,7 @@ def resized_input(model: nn.Module, image_size: int | None) -> Iterator[None]:
     t = model.transform
     saved = (t.min_size, t.max_size)
     t.min_size = (int(image_size),)
-    t.max_size = int(round(saved[1] * int(image_size) / saved[0][0]))
+    t.max_size = scaled_max_size(saved[0][0], saved[1], image_size)
     try:
         yield
     finally:

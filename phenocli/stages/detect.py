@@ -15,6 +15,8 @@ from ..errors import PhenoError
 
 WEIGHTS_DIR = Path(__file__).resolve().parents[2] / "weights"
 
+IMAGE_SIZE_RANGE = (32, 4096)   # shorter image sides (px) the detector may run at; `phenocli train` takes the same
+
 DEFAULTS = {
     "weights": "",              # detector weights file; empty = the shipped weights/detector.pt
     "rotate90": False,          # detect on the image turned 90° clockwise (the paper's option), boxes mapped back
@@ -25,7 +27,7 @@ DEFAULTS = {
                                 # weights file's own (1000 for the shipped detector). Fewer is faster, and on
                                 # the tuning rows 200 kept the recall and dropped a third of the false positives
     "image_size": 0,            # shorter image side inside the network, px; 0 = the weights file's own (560
-                                # for the shipped detector; 480 is about 0.03 s a frame faster, F1 0.012
+                                # for the shipped detector; 480 is about 0.03 s a frame faster, F1 0.014
                                 # lower on the tuning rows)
     "threads": 0,               # CPU threads for the network; 0 = the process's own (torch: one per core, or
                                 # OMP_NUM_THREADS). Set 1 when several runs share the machine
@@ -42,9 +44,9 @@ def validate_params(p: dict) -> list[str]:
     v = p.get("proposals", 0)
     if not isinstance(v, int) or isinstance(v, bool) or v < 0:
         errs.append("proposals must be a whole number >= 0 (0: the weights file's own)")
-    v = p.get("image_size", 0)
-    if not isinstance(v, int) or isinstance(v, bool) or v < 0 or 0 < v < 32 or v > 4096:
-        errs.append("image_size must be 0 (the weights file's own) or a whole number of px in 32..4096")
+    v, (lo, hi) = p.get("image_size", 0), IMAGE_SIZE_RANGE
+    if not isinstance(v, int) or isinstance(v, bool) or (v != 0 and not lo <= v <= hi):
+        errs.append(f"image_size must be 0 (the weights file's own) or a whole number of px in {lo}..{hi}")
     return errs
 
 

@@ -162,13 +162,16 @@ def detector_config(config: dict | None, image_size: int | None) -> dict | None:
     ``max_size`` keeps the default ratio to it unless the config sets it)."""
     if not image_size:
         return config
-    if not isinstance(image_size, int) or isinstance(image_size, bool) or not 32 <= image_size <= 4096:
-        raise PhenoError(None, f"image_size must be a whole number of px in 32..4096, got {image_size!r}")
+    from ..models.detector import scaled_max_size
+    from ..stages.detect import IMAGE_SIZE_RANGE
+    lo, hi = IMAGE_SIZE_RANGE
+    if not isinstance(image_size, int) or isinstance(image_size, bool) or not lo <= image_size <= hi:
+        raise PhenoError(None, f"image_size must be a whole number of px in {lo}..{hi}, got {image_size!r}")
     cfg = dict(config or {})
     d = _detector_defaults()
     cfg["min_size"] = int(image_size)
     if "max_size" not in (config or {}):
-        cfg["max_size"] = max(int(image_size), int(round(image_size * d["max_size"] / d["min_size"])))
+        cfg["max_size"] = scaled_max_size(d["min_size"], d["max_size"], image_size)
     return cfg
 
 
