@@ -31,7 +31,7 @@ def test_width_and_count_run_on_raw_frames_with_the_shipped_weights(tmp_path):
     assert (out / "detections.json").exists()
     metrics = evaluate_run(out, scene / "truth" / "coco.json", None, out / "evaluation")
     got = dict(zip(metrics["metric"], metrics["value"]))
-    # measured with the shipped weights: F1 0.94, mask IoU 0.84, width MAE 0.82 mm over 9 stalks
+    # measured with the shipped weights: F1 0.94, mask IoU 0.87, width MAE 0.82 mm over 9 stalks
     assert got["det_f1"] >= 0.8
     assert got["mask_iou"] >= 0.7
     assert got["width_n_measured"] >= 5 and got["width_mae"] <= 1.6
