@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import shlex
 from pathlib import Path
 
 from phenocli.models.weights import read_weights
@@ -21,3 +22,13 @@ def test_manifest_matches_the_shipped_files():
         assert hashlib.sha256(data).hexdigest() == w["sha256"], w["file"]
         assert len(data) == w["bytes"], w["file"]
         assert read_weights(path)["kind"] == w["kind"], w["file"]
+
+
+def test_manifest_commands_are_the_files_own_and_paste_back_into_a_shell():
+    # the JSON passed to --config must survive: the manifest's command splits back into the argv
+    manifest = json.loads((WEIGHTS / "manifest.json").read_text())
+    for w in manifest["weights"]:
+        argv = read_weights(WEIGHTS / w["file"])["meta"].get("command")
+        if argv is None:
+            continue
+        assert shlex.split(w["command"]) == [str(a) for a in argv], w["file"]

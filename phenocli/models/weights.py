@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import shlex
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -204,7 +205,8 @@ def manifest_entry(path: str | Path) -> dict:
         "sha256": sha256_file(path),
         "bytes": path.stat().st_size,
         "storage": "fp16 (fp32 where a value would overflow)",
-        "command": " ".join(str(a) for a in meta.get("command", [])),
+        # shlex quoting, so the recorded command can be pasted back into a shell as it is
+        "command": shlex.join(str(a) for a in meta.get("command", [])),
         "data": [{k: s.get(k) for k in ("path", "format", "images", "objects")} for s in meta.get("sources", [])],
         "images": meta.get("images"),
         "epochs_run": meta.get("epochs_run"),
