@@ -123,9 +123,10 @@ def test_config_template_and_check(tmp_path):
     r = invoke("config", "--check", t)
     assert r.exit_code == 0 and "disparity → detect → segment → width → count" in r.output
     bad = tmp_path / "bad.yaml"
-    bad.write_text("stages:\n  - width: {height_cm: -1, nope: 1}\n")
+    bad.write_text("stages:\n  - width: {height_cm: -1, min_stalk_share: 1.5, nope: 1}\n")
     r = invoke("config", "--check", bad)
     assert r.exit_code == 2 and "height_cm must be between" in r.output and "unknown parameter 'nope'" in r.output
+    assert "min_stalk_share must be between 0 and 1" in r.output
 
 
 def test_depth_png_input_replaces_stereo_matching(folder):

@@ -130,3 +130,24 @@ def test_low_scoring_detection_is_located_but_its_width_left_out():
     assert row["x_m"] == pytest.approx(0.0, abs=0.003)
     (row,), _ = measure_frame([with_mask(det, mask)], disp, CAM, {"min_score": 0.9})
     assert row["status"] == "ok" and row["width_mm"] == pytest.approx(20.0, abs=0.5)
+
+
+def test_sliver_beside_a_sheath_is_not_a_width():
+    """A leaf sheath wraps the stalk well beyond the reference rows around the set height, and the
+    mask keeps only a 3 px sliver of the stalk's edge there (seed 101 frame_0004: 4.1 mm measured on
+    a 16.1 mm stalk). Above and below, the stalk shows whole."""
+    disp, mask, det = scene(diameter_m=0.02)
+    cols = np.nonzero(mask.any(0))[0]
+    assert cols.size >= 15                      # the stalk is wide enough for a sliver to be a small share
+    sliver = mask.copy()
+    sliver[100:380, : cols[-1] - 2] = False     # rows ~235 ± 25 are the band; ± 5 cm is about ± 40 rows
+    (row,), _ = measure_frame([with_mask(det, sliver)], disp, CAM, {})
+    assert row["status"] == "occluded_at_height"
+    assert math.isnan(row["width_mm"])
+    assert row["depth_m"] == pytest.approx(0.99, abs=0.005)    # still located, for counting
+    # without the whole-mask share the sliver's 3 px would pass for the stalk's width
+    (row,), _ = measure_frame([with_mask(det, sliver)], disp, CAM, {"min_stalk_share": 0.0})
+    assert row["status"] == "ok" and row["width_px"] == pytest.approx(3.0, abs=0.6)
+    # the stalk seen whole is measured as before
+    (row,), _ = measure_frame([with_mask(det, mask)], disp, CAM, {})
+    assert row["status"] == "ok" and row["width_mm"] == pytest.approx(20.0, abs=0.5)

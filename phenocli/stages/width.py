@@ -31,6 +31,9 @@ DEFAULTS = {
     "occlusion_margin_rel": 0.03, # ... or by this share of the stalk's disparity, whichever is more, is occluded
     "min_width_share": 0.8,     # an axis narrower than this share of the stalk's full width nearby is a partial view
     "reference_rows_cm": 5.0,   # the stalk's full width: 75th percentile of its row widths within this of the band
+    "min_stalk_share": 0.45,    # an axis narrower than this share of the 75th percentile of the whole mask's row
+                                # widths is a sliver: the edge of a leaf sheath that hides the stalk over all
+                                # the reference rows, so min_width_share has nothing whole to compare with
     "ground": dict(ground_mod.DEFAULTS),
 }
 
@@ -41,7 +44,8 @@ STATUSES = {
     "no_disparity": "too little valid disparity inside the mask (often: a stalk at the left edge, unseen by the right camera)",
     "outside_stereo": "the stalk lies in the left image's first f·B/Z columns, which the right camera does not see",
     "occluded_at_height": "every width axis at the set height is a partial view: it ends against something nearer, "
-                          "is narrower than the stalk just above and below, or the right camera does not see it",
+                          "is narrower than the stalk just above and below (or a sliver of its width elsewhere), or the right camera "
+                          "does not see it",
     "not_visible_at_height": "the stalk is hidden or out of the image at the set height",
     "no_valid_axis": "no ellipse minor axis within the angle limit",
     "shared_axis": "the width axis is the one a higher-scoring detection measured: the pixels at the set height "
@@ -76,6 +80,9 @@ def validate_params(p: dict) -> list[str]:
             errs.append(f"{'ground.' if where is g else ''}{key} must be a whole number >= 0, not {v!r}")
     if not 0 < float(p.get("min_valid_fraction", 0)) <= 1:
         errs.append("min_valid_fraction must be in (0, 1]")
+    for key in ("min_width_share", "min_stalk_share"):
+        if not 0 <= float(p.get(key, -1)) <= 1:
+            errs.append(f"{key} must be between 0 and 1")
     if not 0 < float(g.get("bottom_fraction", 0)) <= 1:
         errs.append("ground.bottom_fraction must be in (0, 1]")
     return errs
@@ -170,6 +177,18 @@ def _full_width_px(region: np.ndarray, band: np.ndarray, p: dict, z: float, cam)
     reach = int(round(p["reference_rows_cm"] / 100.0 * cam.fy / z))
     lo, hi = max(0, rows[0] - reach), min(region.shape[0], rows[-1] + reach + 1)
     widths = region[lo:hi].sum(axis=1)
+    widths = widths[widths > 0]
+    return float(np.percentile(widths, 75)) if widths.size else 0.0
+
+
+def _stalk_width_px(region: np.ndarray) -> float:
+    """The stalk's typical width in pixels over its whole mask: the 75th percentile of its row widths.
+
+    Unlike :func:`_full_width_px` this also reads rows far from the band, which still show the stalk
+    where a leaf sheath wraps it all around the set height. Taper and lean change row widths by far
+    less than the sliver a sheath's edge leaves (a quarter of the stalk or less).
+    """
+    widths = region.sum(axis=1)
     widths = widths[widths > 0]
     return float(np.percentile(widths, 75)) if widths.size else 0.0
 
@@ -293,10 +312,11 @@ def measure_stalk(det: Detection, mask: np.ndarray | None, disparity: np.ndarray
         return row
     up = np.asarray(plane.normal) if plane is not None else None
     full_px = _full_width_px(region, band, p, z, cam)
+    stalk_px = _stalk_width_px(region)
     profile = _disparity_profile(disp, region, row0=y0)
     best = None
     for a in axes:
-        if a.length_px < p["min_width_share"] * full_px:
+        if a.length_px < p["min_width_share"] * full_px or a.length_px < p["min_stalk_share"] * stalk_px:
             continue  # a leaf or a nearer stalk hides part of the width here
         near = band.copy()
         cy_a = a.centre[1]
