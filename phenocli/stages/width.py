@@ -31,9 +31,10 @@ DEFAULTS = {
     "occlusion_margin_rel": 0.03, # ... or by this share of the stalk's disparity, whichever is more, is occluded
     "min_width_share": 0.8,     # an axis narrower than this share of the stalk's full width nearby is a partial view
     "reference_rows_cm": 5.0,   # the stalk's full width: 75th percentile of its row widths within this of the band
-    "min_stalk_share": 0.45,    # an axis narrower than this share of the 75th percentile of the whole mask's row
+    "min_stalk_share": 0.4,     # an axis narrower than this share of the 75th percentile of the whole mask's row
                                 # widths is a sliver: the edge of a leaf sheath that hides the stalk over all
-                                # the reference rows, so min_width_share has nothing whole to compare with
+                                # the reference rows, so min_width_share has nothing whole to compare with.
+                                # On the tuning rows slivers came at 0.16 and 0.35, whole views from 0.44 up
     "ground": dict(ground_mod.DEFAULTS),
 }
 
@@ -176,17 +177,16 @@ def _full_width_px(region: np.ndarray, band: np.ndarray, p: dict, z: float, cam)
         return 0.0
     reach = int(round(p["reference_rows_cm"] / 100.0 * cam.fy / z))
     lo, hi = max(0, rows[0] - reach), min(region.shape[0], rows[-1] + reach + 1)
-    widths = region[lo:hi].sum(axis=1)
-    widths = widths[widths > 0]
-    return float(np.percentile(widths, 75)) if widths.size else 0.0
+    return _stalk_width_px(region[lo:hi])
 
 
 def _stalk_width_px(region: np.ndarray) -> float:
-    """The stalk's typical width in pixels over its whole mask: the 75th percentile of its row widths.
+    """The stalk's typical width in pixels over the mask rows given: the 75th percentile of their
+    widths (0 for an empty mask).
 
-    Unlike :func:`_full_width_px` this also reads rows far from the band, which still show the stalk
-    where a leaf sheath wraps it all around the set height. Taper and lean change row widths by far
-    less than the sliver a sheath's edge leaves (a quarter of the stalk or less).
+    Over the whole mask (not only near the band, as :func:`_full_width_px` reads it) this still
+    shows the stalk where a leaf sheath wraps it all around the set height. Taper and lean change
+    row widths far less than the sliver a sheath's edge leaves (a third of the stalk or less).
     """
     widths = region.sum(axis=1)
     widths = widths[widths > 0]
