@@ -185,7 +185,7 @@ def _stalk_width_px(region: np.ndarray) -> float:
     widths (0 for an empty mask).
 
     Over the whole mask (not only near the band, as :func:`_full_width_px` reads it) this still
-    shows the stalk where a leaf sheath wraps it all around the set height. Taper and lean change
+    shows the stalk where a leaf sheath hides it all around the set height. Taper and lean change
     row widths far less than the sliver a sheath's edge leaves (a third of the stalk or less).
     """
     widths = region.sum(axis=1)
