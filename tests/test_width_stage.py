@@ -133,7 +133,7 @@ def test_low_scoring_detection_is_located_but_its_width_left_out():
 
 
 def test_sliver_beside_a_sheath_is_not_a_width():
-    """A leaf sheath wraps the stalk well beyond the reference rows around the set height, and the
+    """A leaf sheath hides the stalk well beyond the reference rows around the set height, and the
     mask keeps only a 3 px sliver of the stalk's edge there (seed 101 frame_0004: 4.1 mm measured on
     a 16.1 mm stalk). Above and below, the stalk shows whole."""
     disp, mask, det = scene(diameter_m=0.02)

@@ -311,12 +311,13 @@ def measure_stalk(det: Detection, mask: np.ndarray | None, disparity: np.ndarray
         row["status"] = "no_valid_axis"
         return row
     up = np.asarray(plane.normal) if plane is not None else None
-    full_px = _full_width_px(region, band, p, z, cam)
-    stalk_px = _stalk_width_px(region)
+    # shorter axes are partial views: narrower than the stalk nearby, or a sliver of its whole mask
+    min_len_px = max(p["min_width_share"] * _full_width_px(region, band, p, z, cam),
+                     p["min_stalk_share"] * _stalk_width_px(region))
     profile = _disparity_profile(disp, region, row0=y0)
     best = None
     for a in axes:
-        if a.length_px < p["min_width_share"] * full_px or a.length_px < p["min_stalk_share"] * stalk_px:
+        if a.length_px < min_len_px:
             continue  # a leaf or a nearer stalk hides part of the width here
         near = band.copy()
         cy_a = a.centre[1]
