@@ -46,7 +46,7 @@ def recount(loaded: dict, params: dict) -> tuple[int, int]:
     stalks per metre."""
     c = loaded["calib"]
     res = count(loaded["stalks"], loaded["frames"], loaded["plots"], c.fx, c.cx, c.baseline_m, params)
-    ce = count_errors(res["plots"], loaded["truth"])
+    ce = count_errors(res["plots"], loaded["truth"], res["frames"])
     return int(ce["stalks"].sum()), int(ce["true_stalks"].sum())
 
 

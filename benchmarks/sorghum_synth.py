@@ -91,10 +91,12 @@ def main() -> int:
     print("statuses:", dict(stalks["status"].value_counts()))
 
     print("\nstalks per metre per plot (views merged with frames.csv positions)")
-    ce = count_errors(pd.read_csv(out / "plots.csv", dtype={"plot_id": str}), pd.read_csv(scene / "truth" / "row.csv"))
+    ce = count_errors(pd.read_csv(out / "plots.csv", dtype={"plot_id": str}), pd.read_csv(scene / "truth" / "row.csv"),
+                      pd.read_csv(out / "frames.csv", dtype={"frame": str}))
     print(ce.to_string(index=False, float_format=lambda v: f"{v:.3f}"))
+    ce = ce[ce["true_stalks"].notna()]
     tot_m, tot_t = ce["stalks"].sum(), ce["true_stalks"].sum()
-    length = (ce["end_m"] - ce["start_m"]).sum()
+    length = ce["length_m"].sum()   # the row the frames saw, over which both are counted
     print(f"row: {tot_m / length:.3f} stalks/m measured, {tot_t / length:.3f} true, error {100 * (tot_m - tot_t) / tot_t:+.2f} %")
 
     print(f"\nseconds per {w}x{h} frame (mean of {len(t_disp)}; 2-core CPU)")

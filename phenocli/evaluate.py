@@ -16,6 +16,7 @@ import pandas as pd
 from .detections import Detection
 from .inputs import frame_name_of
 from .metrics import box_iou, detection_metrics, pixel_counts, pixel_metrics
+from .stages.count import frame_intervals, on_stretches, seen_stretches
 
 
 def truth_boxes(coco_path: Path) -> pd.DataFrame:
@@ -27,7 +28,8 @@ def truth_boxes(coco_path: Path) -> pd.DataFrame:
         x, y, w, h = a["bbox"]
         extra = {k: v for k, v in a.items() if k not in ("bbox", "segmentation", "image_id", "id", "category_id", "iscrowd")}
         rows.append({"frame": names[a["image_id"]], "ann_id": a["id"], "x1": x, "y1": y, "x2": x + w, "y2": y + h, **extra})
-    return pd.DataFrame(rows)
+    # the columns even without annotations (a labelled set with no stalk in it)
+    return pd.DataFrame(rows, columns=None if rows else ["frame", "ann_id", "x1", "y1", "x2", "y2"])
 
 
 def match_by_box(pred: pd.DataFrame, truth: pd.DataFrame, min_iou: float = 0.5) -> pd.DataFrame:
@@ -52,8 +54,16 @@ def match_by_box(pred: pd.DataFrame, truth: pd.DataFrame, min_iou: float = 0.5) 
 
 
 def width_errors(stalks: pd.DataFrame, truth: pd.DataFrame, min_iou: float = 0.5) -> pd.DataFrame:
-    """Per matched stalk with a measured width: frame, width_mm, true_mm, error_mm (measured − true)."""
-    pairs = match_by_box(stalks, truth, min_iou)
+    """Per stalk box matched to a true box: frame, status, width_mm, true_mm, error_mm (measured − true), mm.
+
+    Boxes with a width (status ok) are matched first, so a box left unmeasured on the same stalk (a
+    duplicate, a shared axis) cannot take the true box from the measured one; the rest are then
+    matched to the true boxes left.
+    """
+    ok = (stalks["status"] == "ok").to_numpy()
+    first = match_by_box(stalks[ok], truth, min_iou)
+    rest = match_by_box(stalks[~ok], truth.drop(index=first["truth_index"]), min_iou)
+    pairs = pd.concat([first, rest], ignore_index=True).sort_values("pred_index") if len(rest) else first
     rows = []
     for pr in pairs.itertuples(index=False):
         s, t = stalks.loc[pr.pred_index], truth.loc[pr.truth_index]
@@ -74,16 +84,29 @@ def width_summary(errors: pd.DataFrame) -> dict:
             "bias_mm": float(e.mean()) if len(e) else math.nan}
 
 
-def count_errors(plots: pd.DataFrame, truth_row: pd.DataFrame) -> pd.DataFrame:
-    """Per plot: measured and true stalks and stalks per metre, and the relative error of the latter."""
-    out = plots[["plot_id", "start_m", "end_m", "covered_from_m", "covered_to_m", "length_m", "stalks",
-                 "stalks_per_m"]].copy()
-    pos = truth_row["position_m"].to_numpy()
-    # the truth over the same stretch of row that the frames covered
-    lo, hi = out["covered_from_m"].to_numpy(), out["covered_to_m"].to_numpy()
-    out["true_stalks"] = [int(np.count_nonzero((pos >= a) & (pos < b))) for a, b in zip(lo, hi)]
-    out["true_stalks_per_m"] = out["true_stalks"] / (hi - lo)
-    out["error_pct"] = 100.0 * (out["stalks_per_m"] - out["true_stalks_per_m"]) / out["true_stalks_per_m"]
+def count_errors(plots: pd.DataFrame, truth_row: pd.DataFrame, frames: pd.DataFrame | None = None) -> pd.DataFrame:
+    """Per plot: measured and true stalks, both per metre of the row the frames saw, and the relative error (%).
+
+    The truth is counted over the same stretches of row as the run counted: with ``frames`` (the
+    run's frames.csv, start_m/end_m per frame) the union of the frames' stretches inside the plot,
+    so a stalk in a gap no frame saw is not held against the count; without it, covered_from_m to
+    covered_to_m. A plot no frame saw has NaN true stalks, and NaN error where no stalk is true.
+    """
+    out = plots[["plot_id", "start_m", "end_m", "covered_from_m", "covered_to_m", "length_m", "stalks"]].copy()
+    pos = truth_row["position_m"].to_numpy(float)
+    if frames is not None:
+        intervals = frame_intervals(frames)
+        stretches = [seen_stretches(intervals, a, b) for a, b in zip(out["start_m"], out["end_m"])]
+    else:
+        stretches = [[(a, b)] if b > a else [] for a, b in zip(out["covered_from_m"], out["covered_to_m"])]
+    length = out["length_m"].to_numpy(float)
+    seen = np.isfinite(length) & (length > 0) & np.array([bool(s) for s in stretches])
+    out["stalks_per_m"] = np.where(seen, out["stalks"] / np.where(seen, length, 1.0), np.nan)
+    true = np.array([np.count_nonzero(on_stretches(pos, s)) if ok else np.nan for s, ok in zip(stretches, seen)], float)
+    out["true_stalks"] = pd.array([int(t) if ok else None for t, ok in zip(true, seen)], dtype="Int64")
+    out["true_stalks_per_m"] = np.where(seen, true / np.where(seen, length, 1.0), np.nan)
+    true_rate = np.where(true > 0, out["true_stalks_per_m"], np.nan)
+    out["error_pct"] = 100.0 * (out["stalks_per_m"] - true_rate) / true_rate
     return out
 
 
@@ -188,15 +211,21 @@ def evaluate_run(run_dir: Path, truth_coco: Path, row_csv: Path | None, out: Pat
                           ("width_errors.png", histogram(ok["error_mm"], "width error (measured - true)", "mm"))):
             atomic_write_bytes(out / name, cv2.imencode(".png", img)[1].tobytes())
     if row_csv is not None and (run_dir / "plots.csv").exists():
-        ce = count_errors(pd.read_csv(run_dir / "plots.csv", dtype={"plot_id": str}), pd.read_csv(row_csv))
+        frames_csv = run_dir / "frames.csv"
+        frames = pd.read_csv(frames_csv, dtype={"frame": str}) if frames_csv.exists() else None
+        ce = count_errors(pd.read_csv(run_dir / "plots.csv", dtype={"plot_id": str}), pd.read_csv(row_csv), frames)
         atomic_write_csv(ce, out / "plots.csv")
-        tot_m, tot_t = ce["stalks"].sum(), ce["true_stalks"].sum()
-        length = (ce["covered_to_m"] - ce["covered_from_m"]).sum()
-        rows += [("row_stalks_per_m", tot_m / length, "stalks/m"), ("row_true_stalks_per_m", tot_t / length, "stalks/m"),
+        seen = ce[ce["true_stalks"].notna()]   # plots no frame saw have nothing to compare
+        seen = seen.assign(true_stalks=seen["true_stalks"].astype(int))
+        tot_m, tot_t, length = int(seen["stalks"].sum()), int(seen["true_stalks"].sum()), float(seen["length_m"].sum())
+        rows += [("row_stalks_per_m", tot_m / length if length > 0 else math.nan, "stalks/m"),
+                 ("row_true_stalks_per_m", tot_t / length if length > 0 else math.nan, "stalks/m"),
                  ("row_count_error", 100.0 * (tot_m - tot_t) / tot_t if tot_t else math.nan, "%"),
-                 ("plot_count_mae", float((ce["stalks"] - ce["true_stalks"]).abs().mean()), "stalks"),
-                 ("plot_count_r2", r_squared(ce["stalks"], ce["true_stalks"]), "")]
-        img = paired_bars(list(ce["plot_id"]), ce["stalks"], ce["true_stalks"], "stalks per plot (filled: measured)", "stalks")
+                 ("plot_count_mae", float((seen["stalks"] - seen["true_stalks"]).abs().mean()) if len(seen) else math.nan,
+                  "stalks"),
+                 ("plot_count_r2", r_squared(seen["stalks"], seen["true_stalks"]) if len(seen) else math.nan, "")]
+        img = paired_bars(list(seen["plot_id"]), seen["stalks"], seen["true_stalks"], "stalks per plot (filled: measured)",
+                          "stalks")
         atomic_write_bytes(out / "counts_per_plot.png", cv2.imencode(".png", img)[1].tobytes())
     metrics = pd.DataFrame(rows, columns=["metric", "value", "unit"])
     atomic_write_csv(metrics, out / "metrics.csv")

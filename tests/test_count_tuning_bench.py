@@ -24,7 +24,8 @@ def test_recount_matches_the_run_and_follows_its_settings(tmp_path):
                                      "--out", str(out), "-q", "--set", f"count.same_frame_tol_m={tol}",
                                      "--set", "count.same_frame_depth_tol_m=0.02"])
         assert r.exit_code == 0, r.output
-        ce = count_errors(pd.read_csv(out / "plots.csv", dtype={"plot_id": str}), pd.read_csv(EXAMPLE / "truth" / "row.csv"))
+        ce = count_errors(pd.read_csv(out / "plots.csv", dtype={"plot_id": str}), pd.read_csv(EXAMPLE / "truth" / "row.csv"),
+                          pd.read_csv(out / "frames.csv", dtype={"frame": str}))
         runs[tol] = (out, 100.0 * (ce["stalks"].sum() - ce["true_stalks"].sum()) / ce["true_stalks"].sum())
     # the merge run recounted with the merge off gives the other run's figure, and the other way round
     out_on, err_on = runs[0.008]

@@ -62,3 +62,58 @@ def test_evaluate_run_writes_metrics_and_charts(tmp_path):
     assert got["width_mae"] < 1.0  # the constructed stalk is 20 mm wide
     for name in ("metrics.csv", "width_errors.csv", "width_scatter.png", "width_errors.png"):
         assert (tmp_path / "eval" / name).stat().st_size > 0
+
+
+def _plots(rows):
+    import pandas as pd
+    cols = ["plot_id", "start_m", "end_m", "covered_from_m", "covered_to_m", "length_m", "stalks", "stalks_per_m"]
+    return pd.DataFrame(rows, columns=cols)
+
+
+def test_count_errors_count_the_truth_only_where_the_frames_looked():
+    import pandas as pd
+
+    from phenocli.evaluate import count_errors
+    # two frames see [0, 1) and [1.5, 2.5): plot A spans the gap, B has no true stalk, C no frame
+    frames = pd.DataFrame({"frame": ["f0", "f1"], "start_m": [0.0, 1.5], "end_m": [1.0, 2.5]})
+    plots = _plots([("A", 0.0, 2.0, 0.0, 2.0, 1.5, 2, 4 / 3),
+                    ("B", 2.0, 2.5, 2.0, 2.5, 0.5, 1, 2.0),
+                    ("C", 3.0, 4.0, math.nan, math.nan, 0.0, 0, math.nan)])
+    truth = pd.DataFrame({"position_m": [0.5, 1.2, 1.8, 3.5]})      # 1.2 lies in the gap, 3.5 in C
+    ce = count_errors(plots, truth, frames).set_index("plot_id")
+    assert ce.loc["A", "true_stalks"] == 2                            # 0.5 and 1.8, not the unseen 1.2
+    assert ce.loc["A", "true_stalks_per_m"] == pytest.approx(2 / 1.5)
+    assert ce.loc["A", "error_pct"] == pytest.approx(0.0)
+    assert ce.loc["B", "true_stalks"] == 0 and math.isnan(ce.loc["B", "error_pct"])   # not inf
+    assert pd.isna(ce.loc["C", "true_stalks"]) and math.isnan(ce.loc["C", "true_stalks_per_m"])
+    # without the frames the plot's covered span is all there is: the gap's stalk counts
+    assert count_errors(plots, truth).set_index("plot_id").loc["A", "true_stalks"] == 3
+
+
+def test_a_measured_box_keeps_its_true_stalk_against_an_unmeasured_one():
+    import pandas as pd
+
+    from phenocli.evaluate import width_errors
+    truth = pd.DataFrame({"frame": ["f"], "ann_id": [1], "x1": [0.0], "y1": [0.0], "x2": [10.0], "y2": [100.0],
+                          "diameter_mm": [12.0], "stalk_id": [7]})
+    stalks = pd.DataFrame({"frame": ["f", "f"], "status": ["shared_axis", "ok"],
+                           "x1": [0.0, 0.0], "y1": [0.0, 0.0], "x2": [10.0, 8.0], "y2": [100.0, 100.0],  # IoU 1.0, 0.8
+                           "width_mm": [math.nan, 13.0], "width_mm_paper": [math.nan, 13.5], "x_m": [0.1, 0.1]})
+    errs = width_errors(stalks, truth)
+    assert list(errs["status"]) == ["ok"] and errs["error_mm"].tolist() == [pytest.approx(1.0)]
+
+
+def test_evaluate_with_a_truth_file_without_annotations(tmp_path):
+    from typer.testing import CliRunner
+
+    from constructed import write_input_folder
+    from phenocli.cli import app
+    coco = write_input_folder(tmp_path / "in")
+    r = CliRunner().invoke(app, ["width", str(tmp_path / "in"), "-d", str(coco), "-o", str(tmp_path / "out"), "-q"])
+    assert r.exit_code == 0, r.output
+    empty = json.loads(coco.read_text())
+    empty["annotations"] = []
+    (tmp_path / "empty.json").write_text(json.dumps(empty))
+    got = dict(zip(*evaluate_run(tmp_path / "out", tmp_path / "empty.json", None, tmp_path / "eval")[["metric", "value"]]
+                   .to_numpy().T))
+    assert got["det_precision"] == 0.0 and got["width_n_measured"] == 0 and math.isnan(got["width_mae"])

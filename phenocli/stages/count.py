@@ -187,19 +187,34 @@ def covered_length(intervals: list[tuple[float, float]], start: float, end: floa
     return total
 
 
+def frame_intervals(frames: pd.DataFrame) -> list[tuple[float, float]]:
+    """The stretches of row (start_m, end_m), metres, that the frames of a frames table saw in stereo."""
+    return [(a, b) for a, b in zip(frames["start_m"], frames["end_m"]) if math.isfinite(a) and math.isfinite(b)]
+
+
+def seen_stretches(intervals: list[tuple[float, float]], start: float, end: float) -> list[tuple[float, float]]:
+    """``intervals`` clipped to [start, end] (metres), dropping those outside it; they may overlap."""
+    return [(max(a, start), min(b, end)) for a, b in intervals if min(b, end) > max(a, start)]
+
+
+def on_stretches(pos: np.ndarray, stretches: list[tuple[float, float]]) -> np.ndarray:
+    """Boolean per position (metres along the row): inside one of ``stretches`` (start inclusive)."""
+    pos = np.asarray(pos, float)
+    inside = np.zeros(pos.shape, bool)
+    for a, b in stretches:
+        inside |= (pos >= a) & (pos < b)
+    return inside
+
+
 def plot_table(tracks: pd.DataFrame, frames: pd.DataFrame, plots: pd.DataFrame) -> pd.DataFrame:
     """Per plot: unique stalks, stalks per metre of covered row, and width statistics (mm)."""
-    intervals = [(a, b) for a, b in zip(frames["start_m"], frames["end_m"]) if math.isfinite(a) and math.isfinite(b)]
+    intervals = frame_intervals(frames)
     rows = []
     for pl in plots.itertuples(index=False):
         length = covered_length(intervals, pl.start_m, pl.end_m)
-        seen = [(max(a, pl.start_m), min(b, pl.end_m)) for a, b in intervals if min(b, pl.end_m) > max(a, pl.start_m)]
-        pos = tracks["position_m"].to_numpy()
+        seen = seen_stretches(intervals, pl.start_m, pl.end_m)
         # count only the stalks on the stretch of row the frames saw in stereo, as the length does
-        covered = np.zeros(len(tracks), bool)
-        for a, b in seen:
-            covered |= (pos >= a) & (pos < b)
-        inside = tracks[covered]
+        inside = tracks[on_stretches(tracks["position_m"].to_numpy(), seen)]
         w = inside["width_mm"].dropna()
         rows.append({
             "plot_id": pl.plot_id, "start_m": pl.start_m, "end_m": pl.end_m,
