@@ -19,6 +19,58 @@ from .metrics import box_iou, detection_metrics, pixel_counts, pixel_metrics
 from .stages.count import frame_intervals, on_stretches, seen_stretches
 
 
+OUTPUTS = ("metrics.csv", "width_errors.csv", "plots.csv", "width_scatter.png", "width_errors.png",
+           "counts_per_plot.png", "evaluation.json")
+
+
+def check_truth_coco(path: Path) -> None:
+    """PhenoError naming ``path`` unless it is a COCO file the evaluation can read (images with id,
+    file_name, width and height; annotations with a bbox on a listed image)."""
+    from .errors import PhenoError
+    path = Path(path)
+    if not path.is_file():
+        raise PhenoError(path, "truth file not found")
+    try:
+        data = json.loads(path.read_text())
+    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise PhenoError(path, f"not a COCO JSON file: {exc}") from None
+    if not isinstance(data, dict) or not isinstance(data.get("images"), list) \
+            or not isinstance(data.get("annotations"), list):
+        raise PhenoError(path, "not a COCO file: it needs lists 'images' and 'annotations'")
+    ids = set()
+    for i, im in enumerate(data["images"]):
+        missing = [k for k in ("id", "file_name", "width", "height") if not isinstance(im, dict) or k not in im]
+        if missing:
+            raise PhenoError(path, f"images[{i}] has no {', '.join(missing)}")
+        ids.add(im["id"])
+    for i, a in enumerate(data["annotations"]):
+        bbox = a.get("bbox") if isinstance(a, dict) else None
+        if not (isinstance(bbox, list) and len(bbox) == 4 and all(isinstance(v, (int, float)) for v in bbox)):
+            raise PhenoError(path, f"annotations[{i}] has no bbox [x, y, width, height]")
+        if a.get("image_id") not in ids:
+            raise PhenoError(path, f"annotations[{i}] is on image_id {a.get('image_id')!r}, which images does not list")
+        if "id" not in a:
+            raise PhenoError(path, f"annotations[{i}] has no id")
+
+
+def read_truth_row(path: Path) -> pd.DataFrame:
+    """The row's true stalks (a CSV with a numeric position_m column, metres along the row)."""
+    from .errors import PhenoError
+    path = Path(path)
+    if not path.is_file():
+        raise PhenoError(path, "row truth file not found")
+    try:
+        row = pd.read_csv(path)
+    except (pd.errors.ParserError, pd.errors.EmptyDataError, UnicodeDecodeError) as exc:
+        raise PhenoError(path, f"not a CSV file: {str(exc).splitlines()[0]}") from None
+    if "position_m" not in row.columns:
+        raise PhenoError(path, "has no position_m column (the stalks' places along the row, metres)")
+    pos = pd.to_numeric(row["position_m"], errors="coerce")
+    if pos.isna().any():
+        raise PhenoError(path, f"position_m is not a number on line {int(pos.isna().to_numpy().argmax()) + 2}")
+    return row.assign(position_m=pos)
+
+
 def truth_boxes(coco_path: Path) -> pd.DataFrame:
     """Truth annotations as a table: frame, ann_id, x1, y1, x2, y2 and any extra keys (diameter_mm, …)."""
     data = json.loads(Path(coco_path).read_text())
@@ -179,10 +231,20 @@ def evaluate_run(run_dir: Path, truth_coco: Path, row_csv: Path | None, out: Pat
     from .plots import histogram, paired_bars, scatter_vs_truth
     from .reports import atomic_write_csv
 
+    from . import __version__
+    from .reports import atomic_write_json, sha256_file
+
     run_dir, out = Path(run_dir), Path(out)
     stalks_path = run_dir / "stalks.csv"
     if not (run_dir / "detections.json").exists() and not stalks_path.exists():
         raise PhenoError(run_dir, "not a phenocli run folder: no detections.json or stalks.csv")
+    # every input checked before anything is written
+    check_truth_coco(truth_coco)
+    truth_row = read_truth_row(row_csv) if row_csv is not None else None
+    if out.exists() and not out.is_dir():
+        raise PhenoError(out, "--out exists and is not a folder")
+    for name in OUTPUTS:   # figures of an earlier evaluation in this folder must not pass for this one's
+        (out / name).unlink(missing_ok=True)
     truth = load_coco_detections(truth_coco)
     data = json.loads(Path(truth_coco).read_text())
     sizes = {frame_name_of(im["file_name"]): (im["height"], im["width"]) for im in data["images"]}
@@ -210,10 +272,10 @@ def evaluate_run(run_dir: Path, truth_coco: Path, row_csv: Path | None, out: Pat
         for name, img in (("width_scatter.png", scatter_vs_truth(ok["true_mm"], ok["width_mm"], "stalk width", "mm")),
                           ("width_errors.png", histogram(ok["error_mm"], "width error (measured - true)", "mm"))):
             atomic_write_bytes(out / name, cv2.imencode(".png", img)[1].tobytes())
-    if row_csv is not None and (run_dir / "plots.csv").exists():
+    if truth_row is not None and (run_dir / "plots.csv").exists():
         frames_csv = run_dir / "frames.csv"
         frames = pd.read_csv(frames_csv, dtype={"frame": str}) if frames_csv.exists() else None
-        ce = count_errors(pd.read_csv(run_dir / "plots.csv", dtype={"plot_id": str}), pd.read_csv(row_csv), frames)
+        ce = count_errors(pd.read_csv(run_dir / "plots.csv", dtype={"plot_id": str}), truth_row, frames)
         atomic_write_csv(ce, out / "plots.csv")
         seen = ce[ce["true_stalks"].notna()]   # plots no frame saw have nothing to compare
         seen = seen.assign(true_stalks=seen["true_stalks"].astype(int))
@@ -229,4 +291,13 @@ def evaluate_run(run_dir: Path, truth_coco: Path, row_csv: Path | None, out: Pat
         atomic_write_bytes(out / "counts_per_plot.png", cv2.imencode(".png", img)[1].tobytes())
     metrics = pd.DataFrame(rows, columns=["metric", "value", "unit"])
     atomic_write_csv(metrics, out / "metrics.csv")
+    run_json = run_dir / "run.json"
+    atomic_write_json({
+        "phenocli_version": __version__, "run_dir": str(run_dir),
+        "run_json_sha256": sha256_file(run_json) if run_json.exists() else None,
+        "truth": str(truth_coco), "truth_sha256": sha256_file(Path(truth_coco)),
+        "row": str(row_csv) if row_csv is not None else None,
+        "row_sha256": sha256_file(Path(row_csv)) if row_csv is not None else None,
+        "match_iou": 0.5, "det_score_threshold": 0.5,   # detection_figures and width_errors as called above
+    }, out / "evaluation.json")
     return metrics

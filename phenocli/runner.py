@@ -63,21 +63,52 @@ class RunResult:
         return 1 if self.failures or self.skipped_inputs else 0
 
 
-def read_image(path: Path) -> np.ndarray:
-    """An image as 8-bit BGR. 16-bit images (10–16 bits used) are scaled by their bit depth, not cut."""
-    img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+def jpeg_is_complete(data: bytes) -> bool:
+    """False for a JPEG cut short: its last scan (SOS, FF DA) has no end-of-image marker (FF D9) after it.
+
+    OpenCV decodes such a file without an error (libjpeg only prints a warning and greys out the
+    rest), so a frame cut short by a full disk or a pulled card would pass for a real one.
+    Entropy-coded data cannot hold FF D9, so any after the last scan is the real end.
+    """
+    return data.rfind(b"\xff\xd9") > data.rfind(b"\xff\xda") >= 0
+
+
+def _read_raw(path: Path) -> np.ndarray:
+    """The image's pixels as stored (8- or 16-bit, 1, 3 or 4 channels); FrameError when unreadable."""
+    try:
+        data = Path(path).read_bytes()
+    except OSError as e:
+        raise FrameError(path, f"cannot read image: {e.strerror or e}") from None
+    if data[:2] == b"\xff\xd8" and not jpeg_is_complete(data):
+        raise FrameError(path, "truncated JPEG (no end-of-image marker after its last scan)")
+    img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED) if data else None
     if img is None:
         raise FrameError(path, "cannot read image (missing, truncated or not an image)")
-    if img.dtype == np.uint16:
-        bits = max(8, int(np.ceil(np.log2(int(img.max()) + 1))))
-        img = (img >> (bits - 8)).astype(np.uint8) if bits > 8 else img.astype(np.uint8)
-    elif img.dtype != np.uint8:
+    if img.dtype not in (np.uint8, np.uint16):
         raise FrameError(path, f"unsupported pixel type {img.dtype} (expected 8- or 16-bit)")
+    return img
+
+
+def _bit_depth(*images: np.ndarray) -> int:
+    """Bits used by 16-bit images (10–16: the largest value over all of them), at least 8."""
+    top = max(int(im.max()) for im in images)
+    return max(8, int(np.ceil(np.log2(top + 1))))
+
+
+def _to_bgr8(img: np.ndarray, bits: int) -> np.ndarray:
+    if img.dtype == np.uint16:
+        img = (img >> (bits - 8)).astype(np.uint8) if bits > 8 else img.astype(np.uint8)
     if img.ndim == 2:
         img = cv2.cvtColor(img, cv2.COLOR_GRAY2BGR)
     elif img.shape[2] == 4:
         img = cv2.cvtColor(img, cv2.COLOR_BGRA2BGR)
     return img
+
+
+def read_image(path: Path) -> np.ndarray:
+    """An image as 8-bit BGR. 16-bit images (10–16 bits used) are scaled by their bit depth, not cut."""
+    img = _read_raw(path)
+    return _to_bgr8(img, _bit_depth(img) if img.dtype == np.uint16 else 8)
 
 
 def image_size(calib: StereoCalibration, frames: list[Frame]) -> tuple[int, int]:
@@ -94,7 +125,10 @@ def image_size(calib: StereoCalibration, frames: list[Frame]) -> tuple[int, int]
 
 def load_pair(frame: Frame, calib: StereoCalibration) -> tuple[np.ndarray, np.ndarray]:
     """The frame's rectified left and right images (BGR uint8)."""
-    left, right = read_image(frame.left), read_image(frame.right)
+    raw_l, raw_r = _read_raw(frame.left), _read_raw(frame.right)
+    # one gain for both views of a 16-bit pair: stereo matching compares their intensities
+    bits = _bit_depth(raw_l, raw_r) if raw_l.dtype == raw_r.dtype == np.uint16 else 8
+    left, right = _to_bgr8(raw_l, bits), _to_bgr8(raw_r, bits)
     if left.shape != right.shape:
         raise FrameError(frame.right, f"is {right.shape[1]}×{right.shape[0]} but the left image is {left.shape[1]}×{left.shape[0]}")
     if calib.image_size is not None and tuple(calib.image_size) != (left.shape[1], left.shape[0]):
@@ -111,6 +145,12 @@ class Run:
         self.out = Path(opts.out)
         if self.out.exists() and not self.out.is_dir():
             raise PhenoError(self.out, "--out exists and is not a folder")
+        if self.out.resolve() == Path(opts.input).resolve():
+            raise PhenoError(self.out, "--out is the input folder: the reports would overwrite its frames.csv, "
+                                       "plots.csv and disparity/; give another folder")
+        blocked = next((a for a in self.out.resolve().parents if a.exists() and not a.is_dir()), None)
+        if blocked is not None:
+            raise PhenoError(self.out, f"cannot create --out: {blocked} is a file, not a folder")
         self.disc: Discovery = discover(Path(opts.input))
         calib_path = Path(opts.calib) if opts.calib else Path(opts.input) / "calibration"
         self.calib = load_calibration(calib_path)
@@ -160,15 +200,31 @@ class Run:
         self.warnings.append(text)
         tqdm.write(f"warning: {text}")
 
-    def _check_image_size(self) -> None:
-        """A calibration for another camera is a fatal error, found before any work."""
+    def _check_image_size(self, tries: int = 5) -> None:
+        """A calibration for another camera is a fatal error, found before any work.
+
+        Up to ``tries`` readable left images are looked at: one odd frame (a resized copy, a test
+        shot) is recorded and skipped later like any bad frame; only when none of them fits the
+        calibration is it for another camera.
+        """
         if self.calib.image_size is None:
             return
-        first = self.disc.frames[0].left
-        img = cv2.imread(str(first), cv2.IMREAD_UNCHANGED)
-        if img is not None and (img.shape[1], img.shape[0]) != tuple(self.calib.image_size):
+        first = None
+        for frame in self.disc.frames:
+            img = cv2.imread(str(frame.left), cv2.IMREAD_UNCHANGED)
+            if img is None:
+                continue
+            size = (img.shape[1], img.shape[0])
+            if size == tuple(self.calib.image_size):
+                return
+            first = first or (frame.left, size)
+            tries -= 1
+            if tries == 0:
+                break
+        if first is not None:
             w, h = self.calib.image_size
-            raise PhenoError(self.calib.files[0], f"is for {w}×{h} images but {first} is {img.shape[1]}×{img.shape[0]}")
+            raise PhenoError(self.calib.files[0], f"is for {w}×{h} images but {first[0]} is {first[1][0]}×{first[1][1]}"
+                                                  " (and no other frame looked at fits it)")
 
     @staticmethod
     def _signature(frame: Frame) -> str:

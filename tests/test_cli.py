@@ -343,3 +343,63 @@ def test_every_frame_failing_still_writes_the_reports(folder):
     assert r.exit_code == 1 and "Traceback" not in r.output
     assert len(pd.read_csv(out / "failures.csv")) == 3
     assert pd.read_csv(out / "stalks.csv").empty and (out / "run.json").exists()
+
+
+def test_a_jpeg_cut_short_is_a_failed_frame_not_an_empty_one(folder):
+    inp, coco, out = folder
+    for side in ("left", "right"):
+        for name in ("f0", "f1", "f2"):
+            img = cv2.imread(str(inp / side / f"{name}.png"))
+            (inp / side / f"{name}.png").unlink()
+            cv2.imwrite(str(inp / side / f"{name}.jpg"), img, [cv2.IMWRITE_JPEG_QUALITY, 95])
+    whole = (inp / "left" / "f1.jpg").read_bytes()
+    (inp / "left" / "f1.jpg").write_bytes(whole[: len(whole) * 2 // 3])    # a card pulled mid-write
+    from phenocli.runner import jpeg_is_complete
+    assert jpeg_is_complete(whole) and jpeg_is_complete(whole + b"\0" * 16)  # padding after the end is fine
+    assert not jpeg_is_complete(whole[: len(whole) * 2 // 3])
+    coco.write_text(coco.read_text().replace(".png", ".jpg"))
+    r = invoke("width", inp, "-d", coco, "-o", out, "-q")
+    assert r.exit_code == 1
+    fail = pd.read_csv(out / "failures.csv")
+    assert list(fail["frame"]) == ["f1"] and "truncated JPEG" in fail.loc[0, "problem"]
+    assert sorted(pd.read_csv(out / "frames.csv")["frame"]) == ["f0", "f2"]      # not counted as 0 stalks
+
+
+def test_out_may_not_be_the_input_folder_or_under_a_file(folder, tmp_path):
+    inp, coco, out = folder
+    before = {p.name: p.read_bytes() for p in inp.iterdir() if p.is_file()}
+    r = invoke("width", inp, "-d", coco, "-o", inp, "-q")
+    assert r.exit_code == 2 and "--out is the input folder" in r.output
+    assert {p.name: p.read_bytes() for p in inp.iterdir() if p.is_file()} == before
+    (tmp_path / "afile").write_text("x")
+    r = invoke("width", inp, "-d", coco, "-o", tmp_path / "afile" / "sub", "-q")
+    assert r.exit_code == 2 and "is a file, not a folder" in r.output and "Traceback" not in r.output
+
+
+def test_one_gain_for_both_views_of_a_sixteen_bit_pair(folder):
+    inp, coco, out = folder
+    from phenocli.runner import load_pair
+    from phenocli.calibration import load_calibration
+    from phenocli.inputs import discover
+    left, right = cv2.imread(str(inp / "left" / "f0.png")), cv2.imread(str(inp / "right" / "f0.png"))
+    l16, r16 = left.astype(np.uint16) << 2, right.astype(np.uint16) << 2     # 10-bit data
+    r16[0, 0] = 4095                                                        # one hot pixel in the right view
+    cv2.imwrite(str(inp / "left" / "f0.png"), l16)
+    cv2.imwrite(str(inp / "right" / "f0.png"), r16)
+    frame = next(f for f in discover(inp).frames if f.name == "f0")
+    gl, gr = load_pair(frame, load_calibration(inp / "calibration"))
+    # both views scaled as 12-bit: the left is not brightened against the right
+    assert np.array_equal(gl, (l16 >> 4).astype(np.uint8))
+    assert np.array_equal(gr[1:, 1:], (r16 >> 4).astype(np.uint8)[1:, 1:])
+
+
+def test_one_odd_sized_first_frame_is_skipped_not_fatal(folder):
+    inp, coco, out = folder
+    for side in ("left", "right"):
+        img = cv2.imread(str(inp / side / "f0.png"))
+        cv2.imwrite(str(inp / side / "f0.png"), cv2.resize(img, (320, 300)))
+    r = invoke("width", inp, "-d", coco, "-o", out, "-q")
+    assert r.exit_code == 1
+    fail = pd.read_csv(out / "failures.csv")
+    assert list(fail["frame"]) == ["f0"] and "is 320×300" in fail.loc[0, "problem"]
+    assert len(pd.read_csv(out / "frames.csv")) == 2

@@ -117,3 +117,53 @@ def test_evaluate_with_a_truth_file_without_annotations(tmp_path):
     got = dict(zip(*evaluate_run(tmp_path / "out", tmp_path / "empty.json", None, tmp_path / "eval")[["metric", "value"]]
                    .to_numpy().T))
     assert got["det_precision"] == 0.0 and got["width_n_measured"] == 0 and math.isnan(got["width_mae"])
+
+
+@pytest.mark.parametrize("truth_text, row_text, expected", [
+    (None, None, "truth file not found"),
+    ("nope", None, "not a COCO JSON file"),
+    ('{"images": []}', None, "needs lists 'images' and 'annotations'"),
+    ('{"images": [{"id": 1, "file_name": "f0.png"}], "annotations": []}', None, "images[0] has no width, height"),
+    ('{"images": [], "annotations": [{"id": 1, "image_id": 3, "bbox": [0, 0, 1, 1]}]}', None, "image_id 3"),
+    ("good", "a,b\n1,2\n", "has no position_m column"),
+    ("good", "position_m\n0.1\nx\n", "position_m is not a number on line 3"),
+])
+def test_bad_truth_files_are_one_line_errors_before_anything_is_written(tmp_path, truth_text, row_text, expected):
+    from typer.testing import CliRunner
+
+    from constructed import write_input_folder
+    from phenocli.cli import app
+    coco = write_input_folder(tmp_path / "in")
+    r = CliRunner().invoke(app, ["count", str(tmp_path / "in"), "-d", str(coco), "-o", str(tmp_path / "out"), "-q"])
+    assert r.exit_code == 0, r.output
+    truth = tmp_path / "truth.json"
+    if truth_text is not None:
+        truth.write_text(coco.read_text() if truth_text == "good" else truth_text)
+    args = ["evaluate", str(tmp_path / "out"), "--truth", str(truth), "--out", str(tmp_path / "eval")]
+    if row_text is not None:
+        (tmp_path / "row.csv").write_text(row_text)
+        args += ["--row", str(tmp_path / "row.csv")]
+    r = CliRunner().invoke(app, args)
+    assert r.exit_code == 2 and expected in r.output and "Traceback" not in r.output
+    assert str(tmp_path / ("row.csv" if row_text else "truth.json")) in r.output
+    assert not (tmp_path / "eval").exists()
+
+
+def test_a_second_evaluation_leaves_no_figure_of_the_first_and_records_its_inputs(tmp_path):
+    from typer.testing import CliRunner
+
+    from constructed import write_input_folder
+    from phenocli.cli import app
+    from phenocli.reports import sha256_file
+    coco = write_input_folder(tmp_path / "in")
+    r = CliRunner().invoke(app, ["count", str(tmp_path / "in"), "-d", str(coco), "-o", str(tmp_path / "out"), "-q"])
+    assert r.exit_code == 0, r.output
+    row = tmp_path / "row.csv"
+    row.write_text("position_m\n0.0\n")
+    evaluate_run(tmp_path / "out", coco, row, tmp_path / "eval")
+    assert (tmp_path / "eval" / "plots.csv").exists()
+    evaluate_run(tmp_path / "out", coco, None, tmp_path / "eval")       # no counts asked for this time
+    assert not (tmp_path / "eval" / "plots.csv").exists() and not (tmp_path / "eval" / "counts_per_plot.png").exists()
+    prov = json.loads((tmp_path / "eval" / "evaluation.json").read_text())
+    assert prov["truth_sha256"] == sha256_file(coco) and prov["row"] is None
+    assert prov["run_json_sha256"] == sha256_file(tmp_path / "out" / "run.json")
