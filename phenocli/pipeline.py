@@ -72,14 +72,33 @@ class Pipeline:
                 return p
         return None
 
-    def stage_key(self, stage: str, extra: str = "") -> str:
-        """A hash of this stage's parameters and every stage before it: outputs made under another key are stale."""
+    def stage_key(self, stage: str, extra: str = "", _extras: dict | None = None) -> str:
+        """A hash of this stage's parameters and of the stages whose outputs it reads (STAGE_INPUTS),
+        with ``extra`` (the hashes of the files it reads: weights, calibration): outputs made under
+        another key are stale. A change to a stage it does not read (disparity settings, for the
+        detector) keeps its outputs.
+        """
         h = hashlib.sha256(extra.encode())
-        for n, p in self.stages:
-            h.update(json.dumps([n, p], sort_keys=True, default=str).encode())
-            if n == stage:
-                break
+        h.update(json.dumps([stage, self.params(stage)], sort_keys=True, default=str).encode())
+        for dep in STAGE_INPUTS.get(stage, ()):
+            if self.params(dep) is not None:
+                h.update(self.stage_key(dep, (_extras or {}).get(dep, ""), _extras).encode())
         return h.hexdigest()[:16]
+
+    def stage_keys(self, extras: dict[str, str]) -> dict[str, str]:
+        """{stage: stage_key} for every stage, ``extras`` giving each stage's file hashes."""
+        return {n: self.stage_key(n, extras.get(n, ""), extras) for n, _ in self.stages}
+
+
+# Which earlier stages' outputs each stage reads. The detector sees only the images; the segmenter
+# the boxes; widths the disparity, boxes and masks; counts the widths (and through them the rest).
+STAGE_INPUTS = {
+    "disparity": (),
+    "detect": (),
+    "segment": ("detect",),
+    "width": ("disparity", "detect", "segment"),
+    "count": ("width", "disparity", "detect", "segment"),
+}
 
 
 def _type_name(v) -> str:
@@ -195,6 +214,10 @@ def pipeline_from_dict(doc, source: str, overrides=None) -> Pipeline:
     for n in set(names):
         if names.count(n) > 1:
             errors.append(f"stage '{n}' appears {names.count(n)} times")
+    file_errors = list(errors)
+    for i, (name, params) in enumerate(copy.deepcopy(raw)):   # the file's own problems, before any --set
+        merged = _merge_checked(STAGES[name].defaults, params, f"stages[{i}].{name}", file_errors, STAGES[name].words)
+        file_errors.extend(f"stages[{i}].{name}: {e}" for e in STAGES[name].validate(merged))
     for stage, param, value in overrides or []:
         if stage not in names:
             errors.append(f"--set {stage}.{param}: this pipeline has no stage '{stage}' (it has {', '.join(names)})")
@@ -219,7 +242,14 @@ def pipeline_from_dict(doc, source: str, overrides=None) -> Pipeline:
     if [n for n in names if n in order] != order:
         errors.append(f"stages must run in the order {' → '.join(order)}")
     if errors:
-        raise PhenoError(source, "invalid pipeline:\n  " + "\n  ".join(errors))
+        # a problem only a --set brought is the command line's, not the pipeline file's
+        from_set = [e for e in errors if e not in file_errors]
+        if from_set and len(from_set) == len(errors):
+            import re
+            raise PhenoError(None, "invalid --set: " + "; ".join(re.sub(r"^(--set |stages\[\d+\]\.)", "", e)
+                                                                 for e in from_set))
+        raise PhenoError(source, "invalid pipeline:\n  " + "\n  ".join(
+            e + (" (from --set)" if e in from_set and not e.startswith("--set") else "") for e in errors))
     return Pipeline(str(doc.get("name", Path(source).stem)), resolved, source)
 
 

@@ -156,6 +156,7 @@ class Run:
         self.calib = load_calibration(calib_path)
         self._check_image_size()
         self.warnings: list[str] = []
+        self.reused_disparity: dict[str, dict] = {}   # settings of cached disparity a pipeline without the stage read
         self.detections: dict[str, list[Detection]] | None = None
         self.det_sha = ""
         needs_dets = any(pipeline.params(n) is not None for n in ("segment", "width"))
@@ -190,10 +191,15 @@ class Run:
                            "they are counted per frame but not on the row")
         if self.plots is not None and not self.positions:
             self._warn(f"{self.disc.plots_csv}: ignored, because no frame has a position (frames.csv)")
-        # disparity depends on the calibration only; widths and counts on the detections too
-        extra = {"disparity": self.calib.sha256}
-        later = self.calib.sha256 + self.det_sha + "".join(info["sha256"] for _, info in self.models.values())
-        self.keys = {name: pipeline.stage_key(name, extra.get(name, later)) for name, _ in pipeline.stages}
+        # the files each stage reads besides the outputs of earlier stages (pipeline.STAGE_INPUTS)
+        sha = {kind: info["sha256"] for kind, (_, info) in self.models.items()}
+        self.keys = pipeline.stage_keys({
+            "disparity": self.calib.sha256,
+            "detect": sha.get("detector", "") + self.det_sha,
+            "segment": sha.get("segmenter", "") + self.det_sha,
+            "width": self.calib.sha256 + self.det_sha,
+            "count": self.calib.sha256,
+        })
         self.result = RunResult(frames=len(self.disc.frames))
 
     def _warn(self, text: str) -> None:
@@ -293,12 +299,25 @@ class Run:
             disparity_io.check_shape(d, (h, w), frame.depth)
             return d
         cached = self._disparity_out(frame)
-        if self.pipeline.params("disparity") is not None and not self._is_done("disparity", frame):
-            d = disparity_stage.compute_disparity(pair[0], pair[1], self.pipeline.params("disparity"))
+        params = self.pipeline.params("disparity")
+        if params is not None and not self._is_done("disparity", frame):
+            d = disparity_stage.compute_disparity(pair[0], pair[1], params)
             disparity_io.write_disparity_npy(cached, d)
             self._mark_done("disparity", frame)
+            # how it was made, for a later pipeline without the disparity stage that reuses it
+            self.state.setdefault("disparity_made_with", {})[frame.name] = {
+                "inputs": self._signature(frame), "calibration_sha256": self.calib.sha256, "params": params}
             return d
         if cached.exists():
+            made = self.state.get("disparity_made_with", {}).get(frame.name) if params is None else None
+            if params is None:
+                if made is None:
+                    raise FrameError(cached, "no record of the images and settings this disparity was made from: "
+                                             "run the disparity stage again")
+                if made["inputs"] != self._signature(frame) or made["calibration_sha256"] != self.calib.sha256:
+                    raise FrameError(cached, "stale: made from other images or another calibration than this "
+                                             "run's; run the disparity stage again")
+                self.reused_disparity.setdefault(json.dumps(made["params"], sort_keys=True), made["params"])
             d = disparity_io.read_disparity(cached)
             disparity_io.check_shape(d, (h, w), cached)
             return d
@@ -440,9 +459,14 @@ class Run:
             self._write_detections()
         if self.pipeline.params("width") is not None:
             self._aggregate()
+        # the reports in OUT describe this run only: those of stages it does not have are gone
         if self.pipeline.params("count") is None:
             for name in ("frames", "row_stalks", "plots"):
                 (self.out / f"{name}.csv").unlink(missing_ok=True)
+        if self.pipeline.params("width") is None:
+            (self.out / "stalks.csv").unlink(missing_ok=True)
+        if self.pipeline.params("detect") is None and self.pipeline.params("segment") is None:
+            (self.out / "detections.json").unlink(missing_ok=True)
         fail = pd.DataFrame(self.result.failures + [
             {"frame": s.name, "stage": "input", "file": str(s.path), "problem": s.reason} for s in self.disc.skipped
         ], columns=FAILURE_COLUMNS)
@@ -462,6 +486,9 @@ class Run:
                 "plots_csv_sha256": sha256_file(self.disc.plots_csv) if self.disc.plots_csv else None,
             },
         )
+        if self.reused_disparity:
+            prov["disparity_reused"] = {"note": "disparity computed by an earlier run into this folder, with these "
+                                                "settings", "params": list(self.reused_disparity.values())}
         prov["result"] = {"frames": self.result.frames, "processed": self.result.done,
                           "already_done": self.result.skipped_done, "failed": len(self.result.failures),
                           "skipped_inputs": len(self.disc.skipped), "warnings": self.warnings}

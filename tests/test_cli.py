@@ -403,3 +403,33 @@ def test_one_odd_sized_first_frame_is_skipped_not_fatal(folder):
     fail = pd.read_csv(out / "failures.csv")
     assert list(fail["frame"]) == ["f0"] and "is 320×300" in fail.loc[0, "problem"]
     assert len(pd.read_csv(out / "frames.csv")) == 2
+
+
+def test_cached_disparity_is_reused_only_for_the_images_it_was_made_from(tmp_path):
+    from phenocli.synth import write_scene
+    scene = tmp_path / "scene"
+    write_scene(scene, frames=2, seed=4, width=320, height=240, truth_disparity=False)
+    out, coco = tmp_path / "out", scene / "truth" / "coco.json"
+    assert invoke("disparity", scene, "-o", out, "-q", "--set", "disparity.num_disparities=64").exit_code == 0
+    pipe = tmp_path / "widths.yaml"
+    pipe.write_text("stages:\n  - width: {}\n  - count: {}\n")
+    r = invoke("run", pipe, scene, "-d", coco, "-o", out, "-q")
+    assert r.exit_code == 0, r.output
+    prov = json.loads((out / "run.json").read_text())
+    assert prov["disparity_reused"]["params"][0]["num_disparities"] == 64     # what the widths rest on
+    left = scene / "left" / "frame_0001.png"
+    left.write_bytes(left.read_bytes())                 # new data under the same name
+    r = invoke("run", pipe, scene, "-d", coco, "-o", out, "-q")
+    assert r.exit_code == 1
+    fail = pd.read_csv(out / "failures.csv")
+    assert list(fail["frame"]) == ["frame_0001"] and "stale" in fail.loc[0, "problem"]
+
+
+def test_reports_of_stages_a_run_does_not_have_are_removed(folder):
+    inp, coco, out = folder
+    assert invoke("width", inp, "-d", coco, "-o", out, "-q").exit_code == 0
+    assert (out / "stalks.csv").exists()
+    assert invoke("disparity", inp, "-o", out, "-q").exit_code == 0
+    # run.json now describes the disparity run: no widths or counts of the earlier one pass for it
+    assert not any((out / n).exists() for n in ("stalks.csv", "plots.csv", "frames.csv", "detections.json"))
+    assert json.loads((out / "run.json").read_text())["config"]["name"] == "disparity"

@@ -66,13 +66,20 @@ def test_overrides_and_stage_order():
         parse_override("height_cm=3")
 
 
-def test_stage_key_changes_with_parameters_up_to_that_stage():
+def test_stage_key_changes_with_the_parameters_of_the_stages_it_reads():
     a = load_pipeline("width")
     b = load_pipeline("width", [parse_override("count.merge_tol_m=0.05")])
     c = load_pipeline("width", [parse_override("disparity.block_size=7")])
+    d = load_pipeline("width", [parse_override("detect.proposals=300")])
     assert a.stage_key("width") == b.stage_key("width")   # a later stage's change keeps earlier outputs
     assert a.stage_key("count") != b.stage_key("count")
-    assert a.stage_key("width") != c.stage_key("width")   # an earlier stage's change makes them stale
+    assert a.stage_key("width") != c.stage_key("width")   # a change to what it reads makes them stale
+    assert a.stage_key("count") != c.stage_key("count")
+    # the detector and segmenter do not read the disparity: their outputs survive its change
+    assert a.stage_key("detect") == c.stage_key("detect") and a.stage_key("segment") == c.stage_key("segment")
+    assert a.stage_key("segment") != d.stage_key("segment") and a.stage_key("disparity") == d.stage_key("disparity")
+    # boxes made by `phenocli detect` are the width pipeline's boxes: the same key in both
+    assert load_pipeline("detect").stage_key("detect") == a.stage_key("detect")
 
 
 def test_bad_yaml_names_the_line(tmp_path):
@@ -80,3 +87,9 @@ def test_bad_yaml_names_the_line(tmp_path):
     p.write_text("stages:\n  - width: {height_cm: 30\n")
     with pytest.raises(PhenoError, match=r"p.yaml: not valid YAML at line"):
         load_pipeline(p)
+
+
+def test_a_bad_set_is_blamed_on_the_command_line_not_the_shipped_file():
+    with pytest.raises(PhenoError) as exc:
+        load_pipeline("width", [parse_override("width.height_cm=abc")])
+    assert exc.value.path is None and "invalid --set: width.height_cm: must be a number" in str(exc.value)
