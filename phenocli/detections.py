@@ -147,6 +147,13 @@ def _check_rle(seg: dict, path: Path, ann_id) -> None:
         raise PhenoError(path, f"annotation {ann_id}: RLE 'size' must be [height, width]")
     if not isinstance(counts, (str, list)):
         raise PhenoError(path, f"annotation {ann_id}: RLE 'counts' must be a string or a list")
+    try:
+        runs = _rle_counts_from_string(counts) if isinstance(counts, str) else counts
+        ok = all(isinstance(c, int) and c >= 0 for c in runs) and sum(runs) == size[0] * size[1]
+    except IndexError:   # a compressed string cut short
+        ok = False
+    if not ok:
+        raise PhenoError(path, f"annotation {ann_id}: RLE 'counts' do not describe a {size[0]}×{size[1]} mask")
 
 
 def _load_coco(path: Path, known: set[str]) -> dict[str, list[Detection]]:

@@ -634,3 +634,142 @@ def test_cherry_trunks_load():
     merged = D.find_records(CHERRY, colour=(128, 0, 0), merge_gap=15)
     for r in merged.records[::10] + [r for r in merged.records if r.image_path.stem == "cherry_042"]:
         assert len(r.load(masks=False)["boxes"]) == 1, r.image_path
+
+
+# ----------------------------------------------------------------------------------------------
+# labels as tools write them, and settings that used to fail late
+
+def test_an_image_with_no_object_is_a_negative_not_a_crash(tmp_path):
+    data = write_coco_folder(tmp_path / "scene", 2)
+    coco = json.loads((data / "truth" / "coco.json").read_text())
+    write_png(data / "left" / "empty.png", stalk_image([]))
+    coco["images"].append({"id": 99, "file_name": "left/empty.png", "width": W, "height": H})
+    (data / "truth" / "coco.json").write_text(json.dumps(coco))
+    rec = next(r for r in D.find_records(data).records if r.name.endswith("empty"))
+    s = rec.load()
+    assert s["boxes"].shape == (0, 4) and s["masks"].shape == (0, H, W) and s["has_mask"].shape == (0,)
+
+
+def test_cvat_export_layout_and_crowd_masks(tmp_path):
+    # Datumaro (CVAT's COCO export): images/SUBSET/, annotations/instances_SUBSET.json, masks as crowd RLE
+    folder = tmp_path / "export"
+    write_png(folder / "images" / "default" / "f.png", stalk_image([(20, 10, 30, 80)]))
+    m = np.zeros((H, W), bool)
+    m[10:80, 20:30] = True
+    (folder / "annotations").mkdir(parents=True)
+    (folder / "annotations" / "instances_default.json").write_text(json.dumps({
+        "images": [{"id": 1, "file_name": "f.png", "width": W, "height": H}],
+        "categories": [{"id": 1, "name": "stalk"}],
+        "annotations": [{"id": 1, "image_id": 1, "category_id": 1, "bbox": [20, 10, 10, 70],
+                         "segmentation": encode_rle(m), "iscrowd": 1}]}))
+    ds = D.find_records(folder)
+    assert ds.records[0].load()["boxes"].shape == (0, 4) and any("--crowd" in n for n in ds.notes)
+    s = D.find_records(folder, crowd=True).records[0].load()
+    np.testing.assert_array_equal(s["boxes"], [[20, 10, 30, 80]])
+    assert s["masks"][0].sum() == 10 * 70 and list(s["has_mask"]) == [True]
+
+
+@pytest.mark.parametrize("edit, expected", [
+    (lambda a, im: a.update(segmentation=[[1, 2, 3, 4, 5, 6, 7]]), "even number of coordinates"),
+    (lambda a, im: a.update(segmentation=[["a", 2, 3, 4, 5, 6]]), "segmentation is not a number"),
+    (lambda a, im: a.update(bbox=[float("nan"), 1, 2, 3]), "bbox is not finite"),
+    (lambda a, im: a.update(segmentation={"size": [H, W], "counts": "abc"}), "do not describe a"),
+    (lambda a, im: im.update(width=None), "width and height must be whole numbers"),
+])
+def test_malformed_coco_annotations_are_one_line_errors(tmp_path, edit, expected):
+    data = write_coco_folder(tmp_path / "scene", 1)
+    coco = json.loads((data / "truth" / "coco.json").read_text())
+    edit(coco["annotations"][0], coco["images"][0])
+    (data / "truth" / "coco.json").write_text(json.dumps(coco))
+    with pytest.raises(PhenoError, match=expected) as exc:
+        D.find_records(data)
+    assert exc.value.path == data / "truth" / "coco.json"
+
+
+def test_empty_and_outside_boxes_are_skipped_with_a_note(tmp_path):
+    data = write_coco_folder(tmp_path / "scene", 1)
+    coco = json.loads((data / "truth" / "coco.json").read_text())
+    coco["annotations"] += [{"id": 50, "image_id": 1, "category_id": 1, "bbox": [10, 10, 0, 10]},
+                            {"id": 51, "image_id": 1, "category_id": 1, "bbox": [W + 5, 10, 4, 10]}]
+    (data / "truth" / "coco.json").write_text(json.dumps(coco))
+    ds = D.find_records(data)
+    assert len(ds.records[0].shapes) == 1                       # the one real stalk
+    assert any("zero width or height" in n for n in ds.notes) and any("wholly outside" in n for n in ds.notes)
+
+
+def test_resume_with_more_epochs_stretches_the_schedule(tmp_path, stand_ins):
+    data = write_coco_folder(tmp_path / "scene", 3)
+    kw = dict(batch_size=1, lr=0.004, device="cpu", progress=False, workers=0, log=lambda m: None)
+    T.train_segmenter(data, tmp_path / "e.pt", epochs=1, **kw)
+    res = T.train_segmenter(data, tmp_path / "e.pt", epochs=3, resume=tmp_path / "e.pt.ckpt", **kw)
+    # epoch 2 of 3 at the cosine's middle, lr (0.01 + 0.99 · 0.5) · 0.004, not the old run's lr/100
+    assert res["history"][1]["lr"] == pytest.approx(0.004 * T.cosine_factor(1, 3), rel=1e-6)
+
+
+def test_segmenter_without_outlined_validation_objects_validates_on_training_snips(tmp_path, stand_ins):
+    data = write_coco_folder(tmp_path / "scene", 3)
+    val = [r.name for r in D.split(D.find_records(data).records, 0.15, 0)[1]]
+    assert len(val) == 1
+    coco = json.loads((data / "truth" / "coco.json").read_text())
+    val_id = next(im["id"] for im in coco["images"] if im["file_name"] == f"{val[0]}.png")
+    for a in coco["annotations"]:
+        if a["image_id"] == val_id:
+            a["segmentation"] = []                              # the validation image has boxes only
+    (data / "truth" / "coco.json").write_text(json.dumps(coco))
+    notes = []
+    res = T.train_segmenter(data, tmp_path / "v.pt", epochs=1, batch_size=2, device="cpu", progress=False,
+                            workers=0, log=notes.append)
+    assert any("validating on the training snips" in n for n in notes)
+    assert torch.load(tmp_path / "v.pt", weights_only=True)["meta"]["val_snips"] > 0 and res["iou"] < 1.0
+
+
+@pytest.mark.parametrize("kwargs, expected", [
+    (dict(image_size=-8), "image size must be at least 16"),
+    (dict(pad=-3), "pad must be >= 0"),
+    (dict(weight_decay=-1.0), "weight decay must be >= 0"),
+    (dict(config=[1, 2]), "--config must be a mapping"),
+    (dict(device="mps"), "unknown device 'mps'"),
+])
+def test_bad_training_settings_fail_before_training(tmp_path, stand_ins, kwargs, expected):
+    data = write_coco_folder(tmp_path / "scene", 2)
+    kw = {**dict(epochs=1, device="cpu", progress=False, workers=0, log=lambda m: None), **kwargs}
+    with pytest.raises(PhenoError, match=expected):
+        T.train_segmenter(data, tmp_path / "s.pt", **kw)
+    assert not (tmp_path / "s.pt.ckpt").exists()
+    with pytest.raises(PhenoError, match="--out is a folder"):
+        T.train_segmenter(data, tmp_path, epochs=1, device="cpu", progress=False, workers=0, log=lambda m: None)
+
+
+def test_init_that_does_not_fit_names_the_tensors(tmp_path):
+    from phenocli.models.segmenter import build_segmenter
+    from phenocli.models.weights import save_weights
+    data = write_coco_folder(tmp_path / "scene", 2)
+    save_weights(tmp_path / "s.pt", build_segmenter(None, pretrained_backbone=False), "segmenter", None, {})
+    with pytest.raises(PhenoError, match=r"tensor\(s\) of another shape \(lateral"):
+        T.train_segmenter(data, tmp_path / "s2.pt", init=tmp_path / "s.pt", epochs=1, device="cpu", progress=False,
+                          workers=0, log=lambda m: None, config={"decoder_channels": [64, 64, 48, 32, 24]})
+
+
+def test_weights_and_checkpoints_cut_short_say_so(tmp_path, stand_ins):
+    from phenocli.models.weights import load_weights
+    data = write_coco_folder(tmp_path / "scene", 2)
+    T.train_segmenter(data, tmp_path / "s.pt", epochs=1, device="cpu", progress=False, workers=0, log=lambda m: None)
+    whole, ck = (tmp_path / "s.pt").read_bytes(), (tmp_path / "s.pt.ckpt").read_bytes()
+    for cut in (len(whole) // 2, 20_000 if len(whole) > 20_000 else len(whole) // 3):
+        (tmp_path / "cut.pt").write_bytes(whole[:cut])
+        with pytest.raises(PhenoError, match="truncated or corrupt"):
+            load_weights(tmp_path / "cut.pt", "segmenter")
+    (tmp_path / "cut.ckpt").write_bytes(ck[: len(ck) // 2])
+    with pytest.raises(PhenoError, match="truncated or corrupt"):
+        T.train_segmenter(data, tmp_path / "s.pt", resume=tmp_path / "cut.ckpt", device="cpu", progress=False,
+                          workers=0, log=lambda m: None)
+
+
+def test_a_bad_image_found_by_a_loader_worker_is_a_one_line_error(tmp_path, stand_ins):
+    data = write_coco_folder(tmp_path / "scene", 3)
+    bad = data / "left" / "frame_0001.png"
+    bad.write_bytes(bad.read_bytes()[:300])
+    with pytest.raises(PhenoError) as exc:
+        T.train_detector(data, tmp_path / "d.pt", epochs=1, batch_size=3, val_fraction=0, device="cpu",
+                         progress=False, workers=1, log=lambda m: None)
+    assert "frame_0001.png" in str(exc.value) and "Traceback" not in str(exc.value)

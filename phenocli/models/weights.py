@@ -119,6 +119,8 @@ def save_weights(path: str | Path, model: nn.Module, kind: str, config: dict | N
 def _load_problem(e: Exception) -> str:
     """torch.load's exception, as a short phrase for the user."""
     text = str(e)
+    if isinstance(e, OSError) and e.errno == 22:   # EINVAL: torch's zip reader on a file cut short
+        return "truncated or corrupt (incomplete archive)"
     if isinstance(e, OSError) and e.strerror:      # permission denied, I/O error …
         return e.strerror.lower()
     if "central directory" in text or "PytorchStreamReader" in text or isinstance(e, EOFError):

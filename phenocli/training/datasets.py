@@ -26,7 +26,10 @@ A **sample** is a dict::
 A folder that is none of these is searched a few levels down and every data set found is combined
 (``DIR/seed_1000/``, ``DIR/seed_1001/`` ...). ``label`` picks a class by name (COCO category,
 LabelMe label; default: every label is the object); ``colour`` the mask colour (default: the one
-non-black colour of the masks, an error when they have several).
+non-black colour of the masks, an error when they have several); ``crowd`` reads COCO's iscrowd
+annotations as objects, which are otherwise skipped (CVAT's COCO export, through Datumaro, marks
+every mask as crowd, and puts the images in ``images/SUBSET/`` beside
+``annotations/instances_SUBSET.json``, which is found too).
 
 Records are light (paths and parsed annotations); :meth:`Record.load` reads the pixels, so a data
 set of thousands of full-size images does not have to fit in memory.
@@ -43,7 +46,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from ..detections import Detection
+from ..detections import Detection, _check_rle, _number
 from ..errors import PhenoError
 from ..models.lean import LABEL_OF_LEAN, UPRIGHT, lean_of_mask
 
@@ -137,7 +140,7 @@ def make_sample(name: str, image: np.ndarray, boxes, masks, has_mask) -> dict:
     boxes, keep = _clip_boxes(boxes, w, h)
     if masks is not None:
         masks = np.asarray(masks, bool).reshape(-1, h, w)
-        has_mask = has_mask & masks.reshape(len(masks), -1).any(axis=1)   # an outline with no pixel is no outline
+        has_mask = has_mask & masks.reshape(len(masks), h * w).any(axis=1)   # an outline with no pixel is no outline
         masks = masks[keep]
     return {"image": image, "boxes": boxes[keep], "masks": masks, "has_mask": has_mask[keep], "name": name}
 
@@ -286,7 +289,8 @@ def _name(root: Path, image_path: Path, fallback: str) -> str:
         return fallback
 
 
-def _coco_records(path: Path, data: dict, root: Path, label: str | None, notes: list[str]) -> list[Record]:
+def _coco_records(path: Path, data: dict, root: Path, label: str | None, notes: list[str],
+                  crowd_objects: bool = False) -> list[Record]:
     images = data["images"]
     cats = {c.get("id"): str(c.get("name")) for c in data.get("categories", []) if isinstance(c, dict)}
     keep_cats = None
@@ -299,47 +303,78 @@ def _coco_records(path: Path, data: dict, root: Path, label: str | None, notes: 
         if not isinstance(im, dict) or "id" not in im or "file_name" not in im:
             raise PhenoError(path, "an image entry lacks 'id' or 'file_name'")
         by_id[im["id"]] = im
-    # where are the images? file_name is relative to the data folder; CVAT puts them in images/
+    # where are the images? file_name is relative to the data folder; CVAT puts them in images/ and
+    # Datumaro (CVAT's COCO export) in images/SUBSET/ beside annotations/instances_SUBSET.json
     folder = path.parent.parent if path.parent.name in ("truth", "annotations") else path.parent
-    bases = list(dict.fromkeys([folder, path.parent, folder / "images", path.parent / "images"]))
+    subset = path.stem[len("instances_"):] if path.stem.startswith("instances_") else None
+    bases = list(dict.fromkeys([folder, path.parent, folder / "images", path.parent / "images"]
+                               + ([folder / "images" / subset] if subset else [])))
     probe = [str(im["file_name"]).replace("\\", "/") for im in images[:20]]
     hits = [sum((b / f).is_file() for f in probe) for b in bases]
     base = bases[int(np.argmax(hits))] if images else folder
     if images and max(hits) == 0:
         raise PhenoError(path, f"lists image '{probe[0]}' which is not in {folder} "
                                "(nor beside the JSON, nor in images/)")
+    sizes: dict = {}
+    for i, im in by_id.items():
+        if "height" in im and "width" in im:
+            try:
+                sizes[i] = (int(im["height"]), int(im["width"]))
+            except (TypeError, ValueError):
+                raise PhenoError(path, f"image {im['id']!r}: width and height must be whole numbers, got "
+                                       f"{im['width']!r} × {im['height']!r}") from None
     shapes: dict = {i: [] for i in by_id}
-    crowd = 0
+    crowd = empty = outside = 0
     for k, ann in enumerate(data["annotations"]):
         if not isinstance(ann, dict) or ann.get("image_id") not in by_id:
             raise PhenoError(path, f"annotation {ann.get('id', k) if isinstance(ann, dict) else k} refers to an "
                                    "image_id that is not listed")
         if keep_cats is not None and ann.get("category_id") not in keep_cats:
             continue
-        if ann.get("iscrowd", 0):
+        ann_id = ann.get("id", k)
+        if ann.get("iscrowd", 0) and not crowd_objects:
             crowd += 1
             continue
         bbox = ann.get("bbox")
         if not (isinstance(bbox, list) and len(bbox) == 4):
-            raise PhenoError(path, f"annotation {ann.get('id', k)} has no 4-number bbox")
-        try:
-            x, y, w, h = map(float, bbox)
-        except (TypeError, ValueError):
-            raise PhenoError(path, f"annotation {ann.get('id', k)} has a bbox that is not 4 numbers") from None
+            raise PhenoError(path, f"annotation {ann_id} has no 4-number bbox")
+        x, y, w, h = (_number(v, "bbox", path, ann_id) for v in bbox)
+        if w <= 0 or h <= 0:
+            empty += 1
+            continue
+        size = sizes.get(ann["image_id"])
+        if size is not None and (x >= size[1] or y >= size[0] or x + w <= 0 or y + h <= 0):
+            outside += 1
+            continue
         seg = ann.get("segmentation")
-        polys = seg if isinstance(seg, list) and seg and all(isinstance(p, list) for p in seg) else None
-        rle = seg if isinstance(seg, dict) and "counts" in seg else None
-        det = Detection(int(ann.get("id", k)), x, y, x + w, y + h, 1.0, polys, rle)
+        polys = rle = None
+        if isinstance(seg, list) and seg:
+            if not all(isinstance(p, list) and len(p) % 2 == 0 for p in seg):
+                raise PhenoError(path, f"annotation {ann_id}: each polygon needs an even number of coordinates")
+            polys = [[_number(v, "segmentation", path, ann_id) for v in p] for p in seg]
+        elif isinstance(seg, dict) and "counts" in seg:
+            _check_rle(seg, path, ann_id)
+            rle = seg
+        try:
+            det_id = int(ann_id)
+        except (TypeError, ValueError):
+            det_id = k
+        det = Detection(det_id, x, y, x + w, y + h, 1.0, polys, rle)
         shapes[ann["image_id"]].append((det, det.has_mask))
     if crowd:
-        notes.append(f"{path}: {crowd} crowd annotation(s) skipped")
+        notes.append(f"{path}: {crowd} crowd annotation(s) skipped (CVAT's COCO export marks every mask "
+                     "as crowd: --crowd reads them as objects)")
+    if empty:
+        notes.append(f"{path}: {empty} annotation(s) with a bbox of zero width or height skipped")
+    if outside:
+        notes.append(f"{path}: {outside} annotation(s) whose bbox lies wholly outside its image skipped")
     out = []
     for i, im in by_id.items():
         fn = str(im["file_name"]).replace("\\", "/")
         ip = base / fn
         if not ip.is_file():
             raise PhenoError(path, f"lists image '{fn}' which does not exist ({ip})")
-        size = (int(im["height"]), int(im["width"])) if "height" in im and "width" in im else None
+        size = sizes.get(i)
         out.append(Record(_name(root, ip, f"{path.stem}/{Path(fn).stem}"), ip, path, "coco", shapes[i], size))
     return out
 
@@ -467,7 +502,7 @@ def _scan(folder: Path, root: Path, depth: int, opts: dict, found: list, notes: 
         data = _read_json(p)
         kind = json_kind(data)
         if kind == "coco":
-            found.append((p, "COCO", _coco_records(p, data, root, opts["label"], notes)))
+            found.append((p, "COCO", _coco_records(p, data, root, opts["label"], notes, opts["crowd"])))
             any_here = True
         elif kind == "labelme":
             labelme.append(_labelme_record(p, data, root, opts["label"], notes))
@@ -496,7 +531,7 @@ def parse_colour(text: str | tuple | list | None) -> tuple[int, int, int] | None
 
 
 def find_records(data: str | Path | list, *, label: str | None = None, colour=None, tolerance: int = 0,
-                 min_area: int = DEFAULT_MIN_AREA, merge_gap: int = DEFAULT_MERGE_GAP) -> DataSet:
+                 min_area: int = DEFAULT_MIN_AREA, merge_gap: int = DEFAULT_MERGE_GAP, crowd: bool = False) -> DataSet:
     """Find every labelled image under ``data`` (a folder, an annotation file, or a list of them).
 
     Raises PhenoError for a missing or empty folder, a JSON that is neither COCO nor LabelMe, an
@@ -504,7 +539,7 @@ def find_records(data: str | Path | list, *, label: str | None = None, colour=No
     """
     if isinstance(data, (list, tuple)):
         parts = [find_records(d, label=label, colour=colour, tolerance=tolerance, min_area=min_area,
-                              merge_gap=merge_gap) for d in data]
+                              merge_gap=merge_gap, crowd=crowd) for d in data]
         if not parts:
             raise PhenoError(None, "no data folder given")
         if len(parts) > 1:   # names are relative to each part's folder: say which folder
@@ -519,7 +554,7 @@ def find_records(data: str | Path | list, *, label: str | None = None, colour=No
     if int(merge_gap) < 0:
         raise PhenoError(None, f"merge gap must be >= 0 px, got {merge_gap!r}")
     opts = {"label": label, "colour": parse_colour(colour), "tolerance": int(tolerance), "min_area": int(min_area),
-            "merge_gap": int(merge_gap)}
+            "merge_gap": int(merge_gap), "crowd": bool(crowd)}
     found: list = []
     notes: list[str] = []
     unknown: list[Path] = []
@@ -531,7 +566,7 @@ def find_records(data: str | Path | list, *, label: str | None = None, colour=No
                              "is not a label file: give a COCO or LabelMe JSON, or a folder")
         base = root.parent.parent if root.parent.name in ("truth", "annotations") else root.parent
         if kind == "coco":
-            found.append((root, "COCO", _coco_records(root, d, base, label, notes)))
+            found.append((root, "COCO", _coco_records(root, d, base, label, notes, opts["crowd"])))
         else:
             found.append((root, "LabelMe", [_labelme_record(root, d, base, label, notes)]))
     elif root.is_dir():

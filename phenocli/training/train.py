@@ -46,6 +46,7 @@ import argparse
 import json
 import math
 import os
+import re
 import sys
 import time
 from dataclasses import asdict
@@ -96,6 +97,8 @@ def _save_weights(path, model, kind: str, config, meta: dict) -> str:
 def resolve_device(device: str | torch.device = "auto") -> torch.device:
     """'auto' → cuda when torch sees a GPU, else cpu. PhenoError for cuda without a GPU."""
     name = str(device)
+    if name != "auto" and not re.fullmatch(r"cpu|cuda(:\d+)?", name):
+        raise PhenoError(None, f"unknown device '{name}': use auto, cpu or cuda")
     if name == "auto":
         return torch.device("cuda" if torch.cuda.is_available() else "cpu")
     if name.startswith("cuda") and not torch.cuda.is_available():
@@ -149,7 +152,8 @@ def _load_checkpoint(path: Path, kind: str) -> dict:
     try:
         ckpt = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as exc:
-        raise PhenoError(path, f"not a phenocli checkpoint ({str(exc).splitlines()[0][:200]})") from None
+        from ..models.weights import _load_problem
+        raise PhenoError(path, f"cannot read the checkpoint: {_load_problem(exc)}") from None
     if not isinstance(ckpt, dict) or ckpt.get("format") != "phenocli-train-checkpoint":
         raise PhenoError(path, "not a phenocli training checkpoint")
     if ckpt.get("kind") != kind:
@@ -214,7 +218,8 @@ def _read_init(path, kind: str) -> tuple[dict, dict, str]:
 
 def _train(kind: str, data, out, *, epochs, batch_size, lr, device, resume, val_fraction, seed, config, image_size,
            progress, label, colour, tolerance, min_area, merge_gap, optimizer, weight_decay, workers, augment, amp,
-           pretrained, pad, max_width, score_threshold, log, init=None, keep: str = "best") -> dict:
+           pretrained, pad, max_width, score_threshold, log, init=None, keep: str = "best",
+           crowd: bool = False) -> dict:
     t_start = time.time()
     if keep not in ("best", "last"):
         raise PhenoError(None, f"keep must be 'best' or 'last', got {keep!r}")
@@ -228,13 +233,29 @@ def _train(kind: str, data, out, *, epochs, batch_size, lr, device, resume, val_
         raise PhenoError(None, f"epochs must be a whole number >= 1, got {epochs!r}")
     if not isinstance(batch_size, int) or isinstance(batch_size, bool) or batch_size < 1:
         raise PhenoError(None, f"batch_size must be a whole number >= 1, got {batch_size!r}")
+    # settings that would otherwise fail late (after the training) or train on nonsense
+    if image_size is not None and not int(image_size) >= 16:
+        raise PhenoError(None, f"image size must be at least 16 px, got {image_size!r}")
+    if pad is not None and not int(pad) >= 0:
+        raise PhenoError(None, f"pad must be >= 0 px, got {pad!r}")
+    if weight_decay is not None and not float(weight_decay) >= 0:
+        raise PhenoError(None, f"weight decay must be >= 0, got {weight_decay!r}")
+    if config is not None and not isinstance(config, dict):
+        raise PhenoError(None, f"--config must be a mapping of model settings, got {type(config).__name__}")
+    if out.is_dir():
+        raise PhenoError(out, "--out is a folder: give the weights file to write, e.g. weights/mine.pt")
+    try:
+        out.resolve().parent.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise PhenoError(out, f"cannot create its folder: {exc.strerror or exc}") from None
 
     settings = {"seed": int(seed), "val_fraction": float(val_fraction), "config": config, "image_size": image_size,
                 "label": label, "colour": None if colour is None else list(colour) if not isinstance(colour, str)
                 else colour, "tolerance": tolerance, "min_area": min_area, "merge_gap": merge_gap,
                 "batch_size": batch_size, "optimizer": optimizer, "lr": lr, "weight_decay": weight_decay,
                 "augment": bool(augment), "amp": bool(amp), "pretrained_backbone": bool(pretrained), "pad": pad,
-                "max_width": max_width, "score_threshold": score_threshold, "init": None}
+                "max_width": max_width, "score_threshold": score_threshold, "init": None,
+                "crowd": bool(crowd)}
     if init is not None and resume is not None:
         raise PhenoError(None, "give --init (start from weights) or --resume (continue a run), not both")
     init_state = None
@@ -265,7 +286,8 @@ def _train(kind: str, data, out, *, epochs, batch_size, lr, device, resume, val_
 
     # data
     ds = find_records(data, label=settings["label"], colour=settings["colour"], tolerance=settings["tolerance"],
-                      min_area=settings["min_area"], merge_gap=settings.get("merge_gap", 0))
+                      min_area=settings["min_area"], merge_gap=settings.get("merge_gap", 0),
+                      crowd=settings.get("crowd", False))
     for note in ds.notes:
         log(f"note: {note}")
     train_recs, val_recs = split(ds.records, settings["val_fraction"], settings["seed"])
@@ -282,8 +304,8 @@ def _train(kind: str, data, out, *, epochs, batch_size, lr, device, resume, val_
     try:
         model = _build_model(kind, model_cfg, settings["pretrained_backbone"] if ckpt is None and init_state is None
                              else False)
-    except (ValueError, TypeError) as exc:
-        raise PhenoError(None, f"{kind} config: {exc}") from None
+    except (ValueError, TypeError, RuntimeError) as exc:
+        raise PhenoError(None, f"{kind} config: {str(exc).splitlines()[0] if str(exc) else type(exc).__name__}") from None
     if init_state is not None:
         try:
             missing, unexpected = model.load_state_dict(init_state, strict=False)
@@ -292,9 +314,10 @@ def _train(kind: str, data, out, *, epochs, batch_size, lr, device, resume, val_
                 model.load_state_dict(init_state)     # raises, naming the keys
             if new_stages:
                 model.roi_heads.init_stages_from_first()
-        except RuntimeError as exc:
+        except RuntimeError:
+            from ..models.weights import _mismatch
             raise PhenoError(init, f"weights do not fit the {kind} built with this call's settings: "
-                                   f"{str(exc).splitlines()[0]}") from None
+                                   f"{_mismatch(model.state_dict(), init_state)}") from None
     model.to(dev)
     params = [p for p in model.parameters() if p.requires_grad]
     if settings["optimizer"] == "sgd":
@@ -310,6 +333,10 @@ def _train(kind: str, data, out, *, epochs, batch_size, lr, device, resume, val_
         model.load_state_dict(ckpt["model"])
         opt.load_state_dict(ckpt["optimizer"])
         sched.load_state_dict(ckpt["scheduler"])
+        # the optimizer holds the rate of the checkpoint's schedule; with more --epochs the cosine
+        # is stretched to the new end, so the next epoch's rate is this schedule's (the same when unchanged)
+        for group, base in zip(opt.param_groups, sched.base_lrs):
+            group["lr"] = base * cosine_factor(int(ckpt["epoch"]) + 1, epochs)
         if scaler is not None and ckpt.get("scaler"):
             scaler.load_state_dict(ckpt["scaler"])
         start = int(ckpt["epoch"]) + 1
@@ -342,6 +369,9 @@ def _train(kind: str, data, out, *, epochs, batch_size, lr, device, resume, val_
         height, mw = settings["image_size"], settings["max_width"]
         train_ds = SnipDataset(train_recs, settings["pad"], height, mw, aug, settings["seed"], progress)
         val_snips = [sn for r in val_recs for sn in snips_of(r.load(), settings["pad"])]
+        if not val_snips and val_recs is not train_recs:
+            log("note: the validation images hold no outlined object: validating on the training snips")
+            val_snips = [sn for r in train_recs for sn in snips_of(r.load(), settings["pad"])]
         if not len(train_ds):
             raise PhenoError(ds.sources[0]["path"], "no object in the training images has an outline: the "
                                                     "segmenter needs polygons, RLE or mask PNGs, not boxes only")
@@ -405,6 +435,12 @@ def _train(kind: str, data, out, *, epochs, batch_size, lr, device, resume, val_
             scales.train()
         try:
             stats = engine.train_one_epoch(model, opt, loader, dev, epoch, scaler, progress, loss_fn=loss_fn)
+        except RuntimeError as exc:
+            # a bad image found in a loader worker comes back as a RuntimeError holding the traceback
+            text = str(exc).strip()
+            if "Caught PhenoError" not in text:
+                raise
+            raise PhenoError(None, text.splitlines()[-1].split("PhenoError: ", 1)[-1]) from None
         finally:
             if scales is not None:
                 scales.restore()
@@ -467,12 +503,13 @@ def train_detector(data, out, *, epochs: int | None = None, batch_size: int = 4,
                    colour=None, tolerance: int = 0, min_area: int = 64, merge_gap: int = 0,
                    optimizer: str | None = None, weight_decay: float | None = None, workers: int | None = None,
                    augment: bool = True, amp: bool = False, pretrained: bool = True,
-                   score_threshold: float | None = None, log=None, init=None, keep: str = "best") -> dict:
+                   score_threshold: float | None = None, log=None, init=None, keep: str = "best",
+                   crowd: bool = False) -> dict:
     """Fine-tune the Faster R-CNN stalk detector on the labelled images under ``data``; write the
     best model (by validation AP50) to ``out`` and a checkpoint to ``out``.ckpt after every epoch.
 
     ``image_size``: the detector's internal resize (shorter side, px; default: the model's own).
-    ``label``/``colour``/``tolerance``/``min_area``/``merge_gap``: see :func:`find_records`. ``resume``: a
+    ``label``/``colour``/``tolerance``/``min_area``/``merge_gap``/``crowd``: see :func:`find_records`. ``resume``: a
     checkpoint to continue from (its settings are used; ``epochs`` is the total to reach, default
     the checkpoint's; without ``resume`` the default is 20, segmenter 30). ``init``: a weights file
     to start from instead of the ImageNet backbone (fine-tuning the shipped weights on your own
@@ -487,7 +524,7 @@ def train_detector(data, out, *, epochs: int | None = None, batch_size: int = 4,
                   optimizer=optimizer, weight_decay=weight_decay, workers=workers, augment=augment, amp=amp,
                   pretrained=pretrained,
                   pad=None, max_width=None, score_threshold=score_threshold, log=log or _printer(progress), init=init,
-                  keep=keep)
+                  keep=keep, crowd=crowd)
 
 
 def train_segmenter(data, out, *, epochs: int | None = None, batch_size: int = 8, lr: float | None = None,
@@ -496,7 +533,8 @@ def train_segmenter(data, out, *, epochs: int | None = None, batch_size: int = 8
                     colour=None, tolerance: int = 0, min_area: int = 64, merge_gap: int = 0,
                     optimizer: str | None = None, weight_decay: float | None = None, workers: int | None = None,
                     augment: bool = True, amp: bool = False, pretrained: bool = True, pad: int = 4,
-                    max_width: int | None = None, log=None, init=None, keep: str = "best") -> dict:
+                    max_width: int | None = None, log=None, init=None, keep: str = "best",
+                    crowd: bool = False) -> dict:
     """Fine-tune the FCN stalk segmenter on snips cut from the ground-truth boxes under ``data``
     (grown by ``pad`` px, each with its own object's mask; at their own size, or resized to
     ``image_size`` rows and at most ``max_width`` columns, default twice that); write the best model
@@ -507,7 +545,8 @@ def train_segmenter(data, out, *, epochs: int | None = None, batch_size: int = 8
                   label=label, colour=colour, tolerance=tolerance, min_area=min_area, merge_gap=merge_gap,
                   optimizer=optimizer, weight_decay=weight_decay, workers=workers, augment=augment, amp=amp,
                   pretrained=pretrained,
-                  pad=pad, max_width=max_width, score_threshold=None, log=log or _printer(progress), init=init, keep=keep)
+                  pad=pad, max_width=max_width, score_threshold=None, log=log or _printer(progress), init=init, keep=keep,
+                  crowd=crowd)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -564,6 +603,8 @@ def main(argv: list[str] | None = None) -> int:
                     help="mask PNGs: pieces of the colour at most this many px apart are one object (for "
                          "objects that other labels were drawn across, e.g. 15 for the cherry trunks)")
     ap.add_argument("--pad", type=int, default=4, help="segmenter: px added around each box")
+    ap.add_argument("--crowd", action="store_true",
+                    help="COCO: read iscrowd annotations as objects (CVAT's COCO export marks every mask as crowd)")
     ap.add_argument("--workers", type=int, default=None, help="data-loading processes")
     ap.add_argument("--no-augment", action="store_true")
     ap.add_argument("--amp", action="store_true", help="mixed precision (CUDA)")
@@ -577,7 +618,7 @@ def main(argv: list[str] | None = None) -> int:
               image_size=a.image_size, progress=not a.quiet, label=a.label, colour=a.colour, tolerance=a.tolerance,
               min_area=a.min_area, merge_gap=a.merge_gap, optimizer=a.optimizer, weight_decay=a.weight_decay,
               workers=a.workers, augment=not a.no_augment, amp=a.amp, pretrained=not a.no_pretrained, init=a.init,
-              keep=a.keep)
+              keep=a.keep, crowd=a.crowd)
     kw["epochs"] = a.epochs
     if a.batch_size is not None:
         kw["batch_size"] = a.batch_size
