@@ -248,6 +248,7 @@ def test_stale_reports_do_not_survive_a_rerun(folder):
     (lambda a: a.update(bbox=["a", 1, 2, 3]), "bbox is not a number"),
     (lambda a: a.update(bbox=[1, 2, 0, 3]), "width and height must be > 0"),
     (lambda a: a.update(segmentation={"size": [5], "counts": []}), "RLE 'size'"),
+    (lambda a: a.update(segmentation={"size": [5, 5], "counts": [3, 4]}), "do not describe a 5×5 mask"),
     (lambda a: a.update(segmentation=[[1, 2, 3]]), "even number"),
 ])
 def test_malformed_detections(folder, edit, expected):
@@ -265,7 +266,7 @@ def test_malformed_detections(folder, edit, expected):
 def test_rle_of_another_size_fails_that_frame_only(folder):
     inp, coco, out = folder
     data = json.loads(coco.read_text())
-    data["annotations"][0]["segmentation"]["size"] = [10, 10]
+    data["annotations"][0]["segmentation"] = {"size": [10, 10], "counts": [40, 20, 40]}   # a mask, of another image
     coco.write_text(json.dumps(data))
     r = invoke("width", inp, "-d", coco, "-o", out, "-q")
     assert r.exit_code == 1
