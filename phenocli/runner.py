@@ -309,8 +309,8 @@ class Run:
                 "inputs": self._signature(frame), "calibration_sha256": self.calib.sha256, "params": params}
             return d
         if cached.exists():
-            made = self.state.get("disparity_made_with", {}).get(frame.name) if params is None else None
-            if params is None:
+            if params is None:   # made by an earlier run: only for these images and this calibration
+                made = self.state.get("disparity_made_with", {}).get(frame.name)
                 if made is None:
                     raise FrameError(cached, "no record of the images and settings this disparity was made from: "
                                              "run the disparity stage again")
