@@ -150,3 +150,27 @@ def test_a_view_whose_width_was_left_out_for_its_score_still_places_the_stalk():
     assert tracks.loc[0, "width_mm"] == pytest.approx(15.0)       # the median of measured widths only
     tracks, _ = merge_views(obs, 0.03, 0.08)                       # default: views with a width
     assert tracks.loc[0, "position_m"] == pytest.approx(1.000)
+
+
+def test_a_view_joins_the_track_whose_mean_moved_ahead_of_a_newer_one():
+    # a0 and b28 are one stalk (mean 0.014 m), a10 a stalk behind it; c43 lies 0.029 m from the
+    # first track's mean: it joins it, although a newer track (a10) was opened after that track began
+    obs = pd.DataFrame({"frame": ["a", "a", "b", "c"], "world_x_m": [0.000, 0.010, 0.028, 0.043],
+                        "depth_m": [0.70, 0.79, 0.70, 0.70], "width_mm": [15.0] * 4})
+    tracks, label = merge_views(obs, 0.03, 0.08)
+    assert len(tracks) == 2 and label[0] == label[2] == label[3] != label[1]
+
+
+def test_a_frame_without_usable_disparity_covers_no_row():
+    rng = np.random.default_rng(0)
+    stalk_x = np.arange(0.05, 1.0, 0.1)
+    stalks = observe(stalk_x, [0.4, 5.0], rng)           # frame f1 sees no stalk of the row ...
+    blind = pd.DataFrame([{"frame": "f1", "x_m": 0.1, "depth_m": np.nan, "width_mm": np.nan,
+                           "status": "no_disparity", "score": 1.0}])   # ... only a box without a depth
+    frames = pd.DataFrame({"frame": ["f0", "f1"], "image_width": [W, W], "position_m": [0.4, 5.0]})
+    res = count(pd.concat([stalks, blind], ignore_index=True), frames, None, FX, CX, B, {})
+    ft = res["frames"].set_index("frame")
+    assert np.isnan(ft.loc["f1", "start_m"]) and np.isnan(ft.loc["f1", "stalks_per_m"])
+    row = res["plots"].iloc[0]
+    stereo = (W - 0.5 - CX) * DEPTH / FX - (D_ROW - 0.5 - CX) * DEPTH / FX
+    assert row["length_m"] == pytest.approx(stereo, rel=0.02)   # one frame's stretch, not two

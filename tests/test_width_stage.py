@@ -151,3 +151,29 @@ def test_sliver_beside_a_sheath_is_not_a_width():
     # the stalk seen whole is measured as before
     (row,), _ = measure_frame([with_mask(det, mask)], disp, CAM, {})
     assert row["status"] == "ok" and row["width_mm"] == pytest.approx(20.0, abs=0.5)
+
+
+@pytest.mark.parametrize("invalid", [0.0, -1.0, np.nan])
+def test_disparity_marked_invalid_with_zero_or_negative_is_no_disparity(invalid):
+    # many tools write 0 or -1 where they found no match: that is no disparity, not a far stalk
+    disp, mask, det = scene(diameter_m=0.02)
+    d = disp.copy()
+    d[mask & (np.arange(disp.shape[0])[:, None] < 150)] = invalid
+    (row,), _ = measure_frame([with_mask(det, mask)], d, CAM, {})
+    assert row["status"] == "ok"
+    assert row["width_mm"] == pytest.approx(20.0, abs=0.5) and row["depth_m"] == pytest.approx(0.99, abs=0.005)
+
+
+def test_a_stalk_cut_by_the_image_edge_has_no_width():
+    from constructed import W
+    from phenocli.detections import Detection
+    x_edge = (W - 1 - CAM.cx) / CAM.fx                 # a 20 mm stalk centred on the last column
+    disp, mask, det = scene(0.02, x0=x_edge)
+    cols = np.nonzero(mask.any(0))[0]
+    det = Detection(1, float(cols[0]), 0.0, float(W), det.y2, 1.0)
+    (row,), _ = measure_frame([with_mask(det, mask)], disp, CAM, {})
+    assert row["status"] == "occluded_at_height" and math.isnan(row["width_mm"])   # it read 10.4 mm as ok
+    # whole, a few pixels in from the edge, it is still measured
+    disp, mask, det = scene(0.02, x0=(W - 14 - CAM.cx) / CAM.fx)
+    (row,), _ = measure_frame([with_mask(det, mask)], disp, CAM, {})
+    assert row["status"] == "ok" and row["width_mm"] == pytest.approx(20.0, abs=0.5)

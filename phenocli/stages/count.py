@@ -96,17 +96,26 @@ def same_frame_duplicates(stalks: pd.DataFrame, tol_m: float, depth_tol_m: float
 
 
 def frame_table(stalks: pd.DataFrame, frames: pd.DataFrame, fx: float, cx: float, baseline_m: float,
-                row_depth_m: float, sign: float = 1.0, n_duplicates: dict | None = None) -> pd.DataFrame:
+                row_depth_m: float, sign: float = 1.0, n_duplicates: dict | None = None,
+                blind: set | None = None) -> pd.DataFrame:
     """Per-frame counts. ``frames`` has frame, image_width, position_m (NaN when unknown).
 
     footprint_m is the width of row the frame sees at the stalks' median depth in that frame (or at the
     row's median depth when the frame has none). start_m/end_m place on the row, when the position is
     known, the part seen in stereo: the left image's first f·B/Z columns have no match in the right one.
     n_duplicates (frame -> boxes dropped as a second box on a stalk) fills the column of that name.
+    Frames in ``blind`` had boxes but no stalk with a depth (no usable disparity): they saw no row
+    in stereo, so they cover none (start_m/end_m and stalks_per_m NaN) rather than an empty stretch.
     """
     n_dup = n_duplicates or {}
+    blind = blind or set()
     out = []
     for fr in frames.itertuples(index=False):
+        if fr.frame in blind:
+            out.append({"frame": fr.frame, "position_m": fr.position_m, "n_stalks": 0,
+                        "n_duplicates": int(n_dup.get(fr.frame, 0)), "depth_m": math.nan, "footprint_m": math.nan,
+                        "stalks_per_m": math.nan, "start_m": math.nan, "end_m": math.nan})
+            continue
         s = stalks[stalks["frame"] == fr.frame]
         z = float(np.nanmedian(s["depth_m"])) if s["depth_m"].notna().any() else row_depth_m
         foot = fr.image_width * z / fx if math.isfinite(z) else math.nan
@@ -137,18 +146,23 @@ def merge_views(obs: pd.DataFrame, tol_m: float, depth_tol_m: float,
     xs, zs = obs["world_x_m"].to_numpy(), obs["depth_m"].to_numpy()
     frames = obs["frame"].to_numpy()
     groups: list[dict] = []
+    # A group's mean lies at or behind its latest member (the observations come in order along the
+    # row), so once that member is more than tol behind, no later observation can join the group.
+    # Groups are kept while they can; their means move as members join, so they are not in order.
+    active: list[dict] = []
     label = np.full(len(obs), -1)
     for i in order:
+        active = [g for g in active if xs[i] - g["last"] <= tol_m]
         best, best_dx = None, math.inf
-        for g in reversed(groups):
-            dx = xs[i] - g["x"]
-            if dx > tol_m:
-                break  # groups are in order along the row; the rest are further behind
-            if abs(dx) <= tol_m and abs(zs[i] - g["z"]) <= depth_tol_m and frames[i] not in g["frames"] and abs(dx) < best_dx:
-                best, best_dx = g, abs(dx)
+        for g in reversed(active):   # the newest first: on a tie it wins, as before
+            dx = abs(xs[i] - g["x"])
+            if dx <= tol_m and abs(zs[i] - g["z"]) <= depth_tol_m and frames[i] not in g["frames"] and dx < best_dx:
+                best, best_dx = g, dx
         if best is None:
             best = {"members": [], "frames": set(), "x": xs[i], "z": zs[i]}
             groups.append(best)
+            active.append(best)
+        best["last"] = xs[i]
         best["members"].append(i)
         best["frames"].add(frames[i])
         best["x"] = float(np.mean(xs[best["members"]]))
@@ -236,6 +250,8 @@ def count(stalks: pd.DataFrame, frames: pd.DataFrame, plots: pd.DataFrame | None
     Without plots.csv, the whole covered row is one plot named 'row'.
     """
     p = {**DEFAULTS, **params}
+    # frames whose boxes all lack a depth saw no stalk in stereo: they cover no row
+    blind = set(stalks["frame"]) - set(stalks.loc[stalks["depth_m"].notna(), "frame"])
     s = stalks[(stalks["score"].fillna(1.0) >= p["min_score"]) & stalks["depth_m"].notna()]
     row_depth = row_depth_m(s["depth_m"].to_numpy(), p["row_depth_tol_m"])
     # the row in front of the camera; stalks of the rows behind, or with a wrong depth, are not counted
@@ -245,7 +261,7 @@ def count(stalks: pd.DataFrame, frames: pd.DataFrame, plots: pd.DataFrame | None
     s = s[~dup]
     row_depth = float(np.median(s["depth_m"])) if len(s) else math.nan
     sign = along_row_sign(p["camera_looks"])
-    ft = frame_table(s, frames, fx, cx, baseline_m, row_depth, sign, n_dup)
+    ft = frame_table(s, frames, fx, cx, baseline_m, row_depth, sign, n_dup, blind)
     result = {"frames": ft}
     positioned = frames[frames["position_m"].notna()]
     if len(positioned) == 0 or not math.isfinite(row_depth):

@@ -158,7 +158,7 @@ def _disparity_profile(disparity: np.ndarray, region: np.ndarray, min_rows: int 
     (linearly for a tilted camera) along it. Per-row medians fitted with trimmed least squares
     ignore the rows where a nearer leaf's disparity bleeds over the stalk (SGBM's foreground fattening).
     """
-    n, meds = _row_medians(disparity, region & np.isfinite(disparity))
+    n, meds = _row_medians(disparity, region & np.isfinite(disparity) & (disparity > 0))   # <= 0: no match
     rows = np.flatnonzero(n >= 3)
     if len(rows) < min_rows:
         return None
@@ -211,7 +211,9 @@ def _occluded_end(axis, end: int, d_stalk: float, disparity: np.ndarray, labels:
     for t in (1.0, 2.0, 3.0, 4.0, 5.0):
         ix, iy = int(round(x0 + t * ux)), int(round(y0 + t * uy))
         if not (0 <= ix < w and 0 <= iy < h):
-            return False  # the image edge, not an occluder
+            if t == 1.0:
+                return True   # the mask reaches the image edge: the stalk goes on outside the picture
+            break             # an edge a few pixels in from the border: judge it on what lies between
         other = int(labels[iy, ix]) if labels is not None else 0
         if other not in (0, own):
             ys, xs = slice(max(0, iy - 3), iy + 4), slice(max(0, ix - 3), ix + 4)
