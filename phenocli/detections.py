@@ -9,6 +9,7 @@ COCO: ``images`` give ``file_name`` (resolved to a frame by its stem, so ``left/
 from __future__ import annotations
 
 import json
+import warnings
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -51,7 +52,8 @@ class Detection:
 
 
 def rasterize_polygons(polygons: list[list[float]], height: int, width: int) -> np.ndarray:
-    """COCO polygons to bool H×W: a pixel is inside when its centre is (even-odd rule).
+    """COCO polygons to bool H×W: a pixel is inside when its centre is (even-odd rule within a
+    polygon; the polygons of one object are united, as pycocotools merges them).
 
     COCO coordinates put pixel (i, j) over [i, i+1) × [j, j+1), so its centre is (i + 0.5, j + 0.5);
     a 10 px wide box polygon [10, 20) covers exactly columns 10..19, as pycocotools draws it.
@@ -83,7 +85,7 @@ def rasterize_polygons(polygons: list[list[float]], height: int, width: int) -> 
         for k in range(0, int(crosses.sum(axis=1).max()) - 1, 2):
             a, b = xs[:, k:k + 1], xs[:, k + 1:k + 2]
             inside |= (cols[None] >= a) & (cols[None] < b)
-        out[rows, c0:c1] ^= inside
+        out[rows, c0:c1] |= inside
     return out
 
 
@@ -179,7 +181,7 @@ def _load_coco(path: Path, known: set[str]) -> dict[str, list[Detection]]:
         if not isinstance(ann, dict):
             raise PhenoError(path, f"annotation #{k} is not an object")
         ann_id = ann.get("id", k)
-        if ann.get("image_id") not in id_to_name:
+        if not isinstance(ann.get("image_id"), (int, str)) or ann.get("image_id") not in id_to_name:
             raise PhenoError(path, f"annotation {ann_id} refers to image_id {ann.get('image_id')} that is not listed")
         bbox = ann.get("bbox")
         if not (isinstance(bbox, list) and len(bbox) == 4):
@@ -213,7 +215,7 @@ def _lean(value, path: Path, ann_id) -> int | None:
         return None
     try:
         lean = int(float(value))
-    except (TypeError, ValueError):
+    except (TypeError, ValueError, OverflowError):   # OverflowError: inf
         lean = None
     if lean not in (-1, 0, 1) or float(value) != lean:
         raise PhenoError(path, f"annotation {ann_id}: lean must be -1, 0 or 1, got {value!r}")
@@ -222,7 +224,11 @@ def _lean(value, path: Path, ann_id) -> int | None:
 
 def _load_csv(path: Path, known: set[str]) -> dict[str, list[Detection]]:
     try:
-        table = pd.read_csv(path, dtype=str, keep_default_na=False)
+        # header names as written ("frame, x1, y1"), and no row's trailing comma taken for an index
+        with warnings.catch_warnings():   # a trailing comma's empty field is dropped: say nothing of it
+            warnings.simplefilter("ignore", pd.errors.ParserWarning)
+            table = pd.read_csv(path, dtype=str, keep_default_na=False, skipinitialspace=True, index_col=False)
+        table.columns = [str(c).strip() for c in table.columns]
     except Exception as exc:
         raise PhenoError(path, f"cannot read CSV: {str(exc).splitlines()[0]}") from None
     missing = [c for c in ("frame", "x1", "y1", "x2", "y2") if c not in table.columns]
@@ -262,7 +268,10 @@ def to_annotation(det: Detection, image_id: int, ann_id: int) -> dict:
         ann["lean"] = int(det.lean)
     if det.rle is not None:
         ann["segmentation"] = det.rle
-        ann["area"] = int(sum(det.rle["counts"][1::2])) if isinstance(det.rle["counts"], list) else None
+        counts = det.rle["counts"]
+        runs = counts if isinstance(counts, list) else _rle_counts_from_string(
+            counts.decode() if isinstance(counts, bytes) else counts)
+        ann["area"] = int(sum(runs[1::2]))
     elif det.polygons:
         ann["segmentation"] = det.polygons
     return ann

@@ -47,7 +47,7 @@ def check_truth_coco(path: Path) -> None:
         bbox = a.get("bbox") if isinstance(a, dict) else None
         if not (isinstance(bbox, list) and len(bbox) == 4 and all(isinstance(v, (int, float)) for v in bbox)):
             raise PhenoError(path, f"annotations[{i}] has no bbox [x, y, width, height]")
-        if a.get("image_id") not in ids:
+        if not isinstance(a.get("image_id"), (int, str)) or a.get("image_id") not in ids:
             raise PhenoError(path, f"annotations[{i}] is on image_id {a.get('image_id')!r}, which images does not list")
         if "id" not in a:
             raise PhenoError(path, f"annotations[{i}] has no id")

@@ -129,7 +129,8 @@ def _merge_checked(defaults: dict, given: dict, where: str, errors: list[str], w
             if isinstance(val, bool) or not isinstance(val, (int, float)):
                 errors.append(f"{where}.{key}: must be a number, not {val!r}")
             else:
-                out[key] = val  # whole-number checks are the stage's own (validate_params)
+                # 0 and 0.0 are one setting (and one stage key); whole-number checks are the stage's own
+                out[key] = float(val) if isinstance(dv, float) else val
         elif dv is None or isinstance(val, type(dv)):
             out[key] = val
         else:

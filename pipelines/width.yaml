@@ -11,6 +11,7 @@ stages:
   - detect:                 # skipped when --detections gives boxes
       weights: ""              # empty = the shipped weights/detector.pt (or --detector FILE)
       rotate90: false          # detect on the image turned 90° clockwise (the paper's option)
+                               #   (for a detector trained on turned images: the shipped one is upright)
       mirror: false            # true: also detect on the mirrored image and fuse the two (2x the time)
       proposals: 200           # region proposals scored per frame; 0 = the weights file's own (1000)
       image_size: 0            # shorter image side inside the detector, px; 0 = the weights file's own (560)

@@ -107,3 +107,37 @@ def test_polygons_of_many_vertices_rasterize_as_ray_casting_says():
         got = rasterize_polygons([shape.ravel().tolist()], 80, 100)
         want = np.array([[_even_odd(i + 0.5, j + 0.5, shape) for i in range(100)] for j in range(80)])
         assert got.sum() > 100 and (got == want).all()
+
+
+def test_polygons_of_one_object_are_united_as_pycocotools_merges_them():
+    from phenocli.detections import rasterize_polygons
+    # two 20×35 and 20×30 rectangles overlapping over 10×20 px: 700 + 600 − 200 = 1100 px
+    m = rasterize_polygons([[10, 5, 30, 5, 30, 40, 10, 40], [20, 20, 40, 20, 40, 50, 20, 50]], 60, 80)
+    assert m.sum() == 1100 and m[25, 25]                    # the overlap is not a hole
+
+
+def test_csv_as_people_write_it(tmp_path):
+    p = tmp_path / "boxes.csv"
+    p.write_text("frame, x1, y1, x2, y2, score\nf1, 1, 2, 3, 4, 0.5\n")       # spaces after the commas
+    assert [(d.x1, d.y2, d.score) for d in load_detections(p, {"f1"})["f1"]] == [(1, 4, 0.5)]
+    p.write_text("frame,x1,y1,x2,y2\nf1,1,2,3,4,\n")                        # a trailing comma
+    assert [(d.x1, d.y2) for d in load_detections(p, {"f1"})["f1"]] == [(1, 4)]
+    p.write_text("frame,x1,y1,x2,y2,lean\nf1,1,2,3,4,inf\n")
+    with pytest.raises(PhenoError, match="lean must be -1, 0 or 1"):
+        load_detections(p, {"f1"})
+
+
+def test_an_image_id_that_is_not_an_id_is_one_line_error(tmp_path):
+    p = tmp_path / "d.json"
+    write_coco(p, [{"id": 1, "file_name": "f1.png"}], [{"id": 1, "image_id": [1], "bbox": [1, 2, 3, 4]}])
+    with pytest.raises(PhenoError, match="refers to image_id"):
+        load_detections(p, {"f1"})
+
+
+def test_area_of_a_compressed_rle_mask(tmp_path):
+    from phenocli.detections import Detection, to_annotation
+    m = np.zeros((20, 30), bool)
+    m[3:9, 4:11] = True
+    counts = compress_counts(encode_rle(m)["counts"])
+    det = Detection(1, 4, 3, 11, 9, 1.0, rle={"size": [20, 30], "counts": counts})
+    assert to_annotation(det, 1, 1)["area"] == 42

@@ -193,7 +193,7 @@ class CascadeRoIHeads(LeanRoIHeads):
         if self.training:
             losses["loss_classifier"], losses["loss_box_reg"] = fastrcnn_loss(logits, deltas, labels, box_targets)
         probs = [torch.softmax(logits, -1)]
-        decoded = self.box_coder.decode(deltas, proposals)
+        decoded = self._decode(self.box_coder, deltas, proposals)
         if not self.training:
             # refine only what the first head does not already call background (speed: ~1000 proposals a frame)
             flat = torch.cat(proposals)
@@ -212,7 +212,7 @@ class CascadeRoIHeads(LeanRoIHeads):
                 losses[f"loss_classifier_{k + 2}"] = cls * self.stage_loss_weights[k]
                 losses[f"loss_box_reg_{k + 2}"] = reg * self.stage_loss_weights[k]
             probs.append(torch.softmax(logits, -1))
-            decoded = self.stage_coders[k].decode(deltas, boxes)
+            decoded = self._decode(self.stage_coders[k], deltas, boxes)
             proposals = boxes
         if self.training:
             return [], losses
@@ -221,6 +221,11 @@ class CascadeRoIHeads(LeanRoIHeads):
         score = torch.stack(probs).mean(0)
         boxes, scores, labels = self.final_step(decoded, score, n, image_shapes)
         return [{"boxes": b, "scores": s, "labels": lab} for b, s, lab in zip(boxes, scores, labels)], {}
+
+    @staticmethod
+    def _decode(coder, deltas, boxes) -> torch.Tensor:
+        """P × classes × 4 boxes; torchvision leaves them flat when no box is left (a blank frame)."""
+        return coder.decode(deltas, boxes).reshape(deltas.shape[0], deltas.shape[1] // 4, 4)
 
     @staticmethod
     def _best_class_boxes(decoded, probs, proposals, image_shapes) -> list[torch.Tensor]:
@@ -398,6 +403,22 @@ def final_nms_off(model: nn.Module, score_floor: float) -> Iterator[None]:
 
 
 @contextmanager
+def score_threshold(model: nn.Module, min_score: float | None) -> Iterator[None]:
+    """Within the block the detector keeps boxes scoring at least ``min_score`` (None or 0: the
+    weights' own threshold, chosen with them on tuning rows). Restored on leaving, also after an error."""
+    if not min_score:
+        yield
+        return
+    heads = model.roi_heads
+    saved = heads.score_thresh
+    heads.score_thresh = float(min_score)
+    try:
+        yield
+    finally:
+        heads.score_thresh = saved
+
+
+@contextmanager
 def proposals_limited(model: nn.Module, proposals: int | None) -> Iterator[None]:
     """Within the block the detector scores at most ``proposals`` region proposals per image at
     inference (its RPN's best after NMS; None or 0: the weights' own ``rpn_post_nms_top_n_test``).
@@ -466,7 +487,8 @@ def detect_mirrored(model: nn.Module, img: np.ndarray) -> tuple[np.ndarray, np.n
 
 
 def detect(model: nn.Module, image_bgr_uint8: np.ndarray, rotate90: bool = False, with_lean: bool = False,
-           mirror: bool = False, proposals: int | None = None, image_size: int | None = None) -> list[tuple]:
+           mirror: bool = False, proposals: int | None = None, image_size: int | None = None,
+           min_score: float | None = None) -> list[tuple]:
     """Stalk boxes ``(x1, y1, x2, y2, score)`` in the image's pixels, best first; with ``with_lean``
     ``(x1, y1, x2, y2, score, lean)``, lean as in :mod:`phenocli.models.lean` (0 upright, +1
     down-right, −1 down-left; always 0 for a detector without lean classes).
@@ -476,14 +498,15 @@ def detect(model: nn.Module, image_bgr_uint8: np.ndarray, rotate90: bool = False
     the boxes mapped back to the image as given (a turn swaps the diagonals, so leans flip sign).
     With ``mirror`` it also detects on the mirrored image and fuses the two (:func:`detect_mirrored`).
     ``proposals`` caps the region proposals scored per image (:func:`proposals_limited`);
-    ``image_size`` overrides the shorter side it resizes images to inside (:func:`resized_input`).
+    ``image_size`` overrides the shorter side it resizes images to inside (:func:`resized_input`);
+    ``min_score`` the score a box needs (:func:`score_threshold`).
     """
     img = np.asarray(image_bgr_uint8)
     height = img.shape[0]
     if rotate90:
         img = rotate_cw(img)
     model.eval()
-    with proposals_limited(model, proposals), resized_input(model, image_size):
+    with proposals_limited(model, proposals), resized_input(model, image_size), score_threshold(model, min_score):
         boxes, scores, leans = detect_mirrored(model, img) if mirror else one_pass(model, img)
     rows = np.concatenate([boxes, scores.reshape(-1, 1), leans.reshape(-1, 1).astype(np.float64)], axis=1)
     if rotate90:

@@ -20,7 +20,8 @@ IMAGE_SIZE_RANGE = (32, 4096)   # shorter image sides (px) the detector may run 
 DEFAULTS = {
     "weights": "",              # detector weights file; empty = the shipped weights/detector.pt
     "rotate90": False,          # detect on the image turned 90° clockwise (the paper's option), boxes mapped back
-    "min_score": 0.5,           # keep boxes scoring at least this
+    "min_score": 0.0,           # keep boxes scoring at least this; 0 = the weights file's own threshold (0.6
+                                # for the shipped detector, chosen with its band NMS settings on tuning rows)
     "mirror": False,            # also detect on the mirrored image and fuse (models/tta.py): fewer misses and
                                 # spurious boxes for twice the detection time
     "proposals": 200,           # region proposals scored per image (the RPN's best after its NMS); 0 = the
@@ -63,10 +64,25 @@ def weights_path(param: str, kind: str) -> Path:
     return Path(param) if param else WEIGHTS_DIR / f"{kind}.pt"
 
 
+_CORES: int | None = None   # torch's own thread count, before any stage set one
+
+
+def use_threads(threads: int) -> None:
+    """Give torch ``threads`` CPU threads (0: its own default, one per core). The setting is the
+    process's, so each network stage sets its own before it runs, not only when its model loads."""
+    import torch
+    global _CORES
+    if _CORES is None:
+        _CORES = torch.get_num_threads()
+    want = int(threads) or _CORES
+    if torch.get_num_threads() != want:
+        torch.set_num_threads(want)
+
+
 def load_model(param: str, kind: str, threads: int = 0):
     """(model, info) from a phenocli weights file, ready for inference (eval mode, sped up by
     :func:`phenocli.models.inference.prepare_for_inference`: not for training or saving); PhenoError
-    naming the file when it is unusable. ``threads`` > 0 sets torch's CPU threads for the process."""
+    naming the file when it is unusable. ``threads``: see :func:`use_threads`."""
     import torch
 
     from ..models.inference import prepare_for_inference
@@ -75,8 +91,7 @@ def load_model(param: str, kind: str, threads: int = 0):
     if not path.exists():
         raise PhenoError(path, f"{kind} weights file does not exist (train one with `phenocli train {kind}`, "
                                f"or pass --{kind} FILE)")
-    if threads:
-        torch.set_num_threads(threads)
+    use_threads(threads)
     model, info = load_weights(path, kind)
     return prepare_for_inference(model), info
 
@@ -84,9 +99,9 @@ def load_model(param: str, kind: str, threads: int = 0):
 def detect_frame(model, image_bgr: np.ndarray, params: dict) -> list[Detection]:
     """Boxes (pixel edges, x2/y2 exclusive) with scores, best first, for one image."""
     from ..models.detector import detect
+    use_threads(int(params.get("threads", 0)))
     boxes = detect(model, image_bgr, rotate90=bool(params.get("rotate90", False)), with_lean=True,
                    mirror=bool(params.get("mirror", False)), proposals=int(params.get("proposals", 0)),
-                   image_size=int(params.get("image_size", 0)))
-    keep = [b for b in boxes if b[4] >= params.get("min_score", 0.0)]
+                   image_size=int(params.get("image_size", 0)), min_score=float(params.get("min_score", 0.0)))
     return [Detection(k, float(x1), float(y1), float(x2), float(y2), float(s), lean=int(lean))
-            for k, (x1, y1, x2, y2, s, lean) in enumerate(keep)]
+            for k, (x1, y1, x2, y2, s, lean) in enumerate(boxes)]

@@ -8,7 +8,7 @@ from __future__ import annotations
 import numpy as np
 
 from ..detections import Detection, encode_rle
-from .detect import load_model, threads_errors  # noqa: F401  (load_model: the same loading for both networks)
+from .detect import load_model, threads_errors, use_threads  # noqa: F401  (load_model: the same loading for both)
 
 DEFAULTS = {
     "weights": "",              # segmenter weights file; empty = the shipped weights/segmenter.pt
@@ -34,6 +34,8 @@ def validate_params(p: dict) -> list[str]:
 def segment_frame(model, image_bgr: np.ndarray, detections: list[Detection], params: dict) -> list[Detection]:
     """Give each detection a mask: the segmenter's stalk pixels inside its box (the padding only adds context)."""
     from ..models.segmenter import segment
+    if model is not None:
+        use_threads(int(params.get("threads", 0)))
     h, w = image_bgr.shape[:2]
     pad = int(params.get("pad_px", 4))
     for det in detections:
@@ -46,8 +48,9 @@ def segment_frame(model, image_bgr: np.ndarray, detections: list[Detection], par
             snip = segment(model, image_bgr[y1:y2, x1:x2], float(params.get("threshold", 0.5)))
             mask[y1:y2, x1:x2] = snip
             # the box bounds the stalk: pixels in the padding belong to neighbours
-            bx1, by1 = max(0, int(np.floor(det.x1))), max(0, int(np.floor(det.y1)))
-            bx2, by2 = min(w, int(np.ceil(det.x2))), min(h, int(np.ceil(det.y2)))
+            # clamped both ways: a box wholly above or left of the image would otherwise index from the end
+            bx1, by1 = min(w, max(0, int(np.floor(det.x1)))), min(h, max(0, int(np.floor(det.y1))))
+            bx2, by2 = max(0, min(w, int(np.ceil(det.x2)))), max(0, min(h, int(np.ceil(det.y2))))
             inside = np.zeros((h, w), bool)
             inside[by1:by2, bx1:bx2] = True
             mask &= inside

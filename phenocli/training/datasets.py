@@ -326,7 +326,8 @@ def _coco_records(path: Path, data: dict, root: Path, label: str | None, notes: 
     shapes: dict = {i: [] for i in by_id}
     crowd = empty = outside = 0
     for k, ann in enumerate(data["annotations"]):
-        if not isinstance(ann, dict) or ann.get("image_id") not in by_id:
+        iid = ann.get("image_id") if isinstance(ann, dict) else None
+        if not isinstance(iid, (int, str)) or iid not in by_id:
             raise PhenoError(path, f"annotation {ann.get('id', k) if isinstance(ann, dict) else k} refers to an "
                                    "image_id that is not listed")
         if keep_cats is not None and ann.get("category_id") not in keep_cats:
