@@ -545,3 +545,25 @@ def test_damage_before_any_image_is_named(tmp_path):
     cut.write_bytes(p.read_bytes()[:400])
     with pytest.raises(PhenoError, match="damaged or cut short at byte .*before any image message"):
         extract(cut, tmp_path / "out", ExtractOptions())
+
+
+def test_images_of_rectified_topics_are_not_rectified_again(tmp_path):
+    # CameraInfo gives the raw camera (distortion, a rectifying rotation); image_rect topics are
+    # rectified already: the calibration written is the rectified camera, with P's focal length and baseline
+    th = 0.02
+    R = np.array([[np.cos(th), 0, np.sin(th)], [0, 1, 0], [-np.sin(th), 0, np.cos(th)]])
+    K = np.array([[470.0, 0, 31.5], [0, 470.0, 23.5], [0, 0, 1]])
+    P_l = np.array([[480.0, 0, 32.0, 0], [0, 480.0, 24.0, 0], [0, 0, 1, 0]])
+    P_r = P_l.copy()
+    P_r[0, 3] = -480.0 * 0.1
+    info = lambda P: {"width": W, "height": H, "K": K, "D": [-0.2, 0.05, 0, 0, 0], "R": R, "P": P}
+    img = np.random.default_rng(1).integers(0, 255, (H, W, 3), dtype=np.uint8)
+    items = [("/cam/left/camera_info", "info", info(P_l), T0), ("/cam/right/camera_info", "info", info(P_r), T0),
+             ("/cam/left/image_rect_color", "image", img, T0), ("/cam/right/image_rect_color", "image", img, T0)]
+    res = extract(_write(tmp_path / "rect", "mcap", items), tmp_path / "out", ExtractOptions())
+    assert any("rectified topics" in n for n in res.notes)
+    cal = load_calibration(tmp_path / "out" / "calibration")
+    assert not cal.needs_rectification
+    assert cal.fx == pytest.approx(480.0) and cal.baseline_m == pytest.approx(0.1)
+    left, _ = cal.rectify(img, img)
+    assert np.array_equal(left, img)

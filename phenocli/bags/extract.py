@@ -210,6 +210,11 @@ def _usable_camera_info(msg) -> str | None:
     return None
 
 
+def _is_rectified_topic(topic: str) -> bool:
+    """image_rect, image_rect_color, image_rect_mono …: the driver has rectified these already."""
+    return "rect" in topic.rstrip("/").rsplit("/", 1)[-1]
+
+
 def _write_calibration(bag: Bag, infos: dict, opts: ExtractOptions, out: Path, res: ExtractResult) -> None:
     """OUT/calibration/ from --calib or CameraInfo, replaced as a whole so no file of another source
     stays beside it (the loader would prefer a stale left/right pair)."""
@@ -233,12 +238,22 @@ def _write_calibration(bag: Bag, infos: dict, opts: ExtractOptions, out: Path, r
                 why = "; ".join(f"{k} {v}" for k, v in bad.items())
                 res.notes.append(f"no usable CameraInfo ({why}): pass --calib to measure in millimetres")
                 return
+            # CameraInfo describes the raw camera; images of the *_rect topics are already rectified,
+            # and rectifying them again with K, D and R would warp every pixel: write the rectified
+            # camera (K from P, no distortion, no rotation) for them
+            rectified = _is_rectified_topic(res.left_topic) and _is_rectified_topic(res.right_topic)
+            if rectified:
+                res.notes.append("images from rectified topics: calibration written as the rectified camera "
+                                 "(K from P, no distortion, R = I)")
             for side in ("left", "right"):
                 a = _camera_info_arrays(infos[side])
                 d = a["D"] if a["D"].size in (0, 4, 5, 8, 12, 14) else a["D"][:5]
+                k, r, model = a["K"], a["R"], a["model"]
+                if rectified:
+                    k, d, r, model = np.asarray(a["P"], float)[:, :3], np.zeros(5), np.eye(3), "plumb_bob"
                 try:
                     write_ros_camera_info(tmp / f"{side}.yaml", name=side, width=a["width"], height=a["height"],
-                                          K=a["K"], D=d, R=a["R"], P=a["P"], distortion_model=a["model"])
+                                          K=k, D=d, R=r, P=a["P"], distortion_model=model)
                 except ValueError as exc:
                     raise PhenoError(bag.path, f"CameraInfo of the {side} camera: {exc}") from None
             res.calibration = "CameraInfo"
