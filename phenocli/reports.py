@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import math
 import platform
 import sys
 from datetime import datetime, timezone
@@ -16,7 +17,21 @@ from .atomic import atomic_write_bytes
 
 
 def atomic_write_csv(table: pd.DataFrame, path: Path) -> None:
-    atomic_write_bytes(path, table.to_csv(index=False, float_format="%.6g").encode())
+    """``table`` as CSV, written atomically. Numbers keep 6 significant digits, and positions and
+    lengths in metres (columns ending in ``_m``) at least 0.01 mm whatever their size: six digits
+    of a place 1.2 km along a row would be a centimetre, a third of the merge tolerance."""
+    out = table.copy()
+    for col in out.columns:
+        if str(col).endswith("_m") and pd.api.types.is_float_dtype(out[col]):
+            out[col] = out[col].map(_metres)
+    atomic_write_bytes(path, out.to_csv(index=False, float_format="%.6g").encode())
+
+
+def _metres(v: float) -> str:
+    if pd.isna(v):
+        return ""
+    digits = max(6, int(math.floor(math.log10(abs(v)))) + 6) if v else 6   # 5 decimals at least
+    return f"{v:.{digits}g}"
 
 
 def read_stalks_csv(path: Path) -> pd.DataFrame:

@@ -434,3 +434,13 @@ def test_reports_of_stages_a_run_does_not_have_are_removed(folder):
     # run.json now describes the disparity run: no widths or counts of the earlier one pass for it
     assert not any((out / n).exists() for n in ("stalks.csv", "plots.csv", "frames.csv", "detections.json"))
     assert json.loads((out / "run.json").read_text())["config"]["name"] == "disparity"
+
+
+def test_places_along_a_long_row_keep_their_hundredth_of_a_millimetre(tmp_path):
+    from phenocli.reports import atomic_write_csv
+    t = pd.DataFrame({"position_m": [1234.567891, 0.0442344, np.nan], "width_mm": [9.2325412, 1.0, 2.0]})
+    atomic_write_csv(t, tmp_path / "t.csv")
+    back = pd.read_csv(tmp_path / "t.csv")
+    assert back["position_m"].iloc[0] == pytest.approx(1234.56789, abs=1e-6)     # 6 digits would give 1234.57
+    assert back["position_m"].iloc[1] == pytest.approx(0.0442344, abs=1e-9) and np.isnan(back["position_m"].iloc[2])
+    assert (tmp_path / "t.csv").read_text().splitlines()[1] == "1234.56789,9.23254"
