@@ -260,3 +260,64 @@ def test_stale_outputs_duplicate_names_dem_params_and_16_bit_images(folder, tmp_
 def test_training_rejects_zero_epochs(tmp_path):
     from phenocli.stems.train import main
     assert main(["stems", "--data", str(tmp_path), "--out", str(tmp_path / "w.pt"), "--epochs", "0"]) == 2
+
+
+def test_out_whose_masks_would_be_the_truth_folder_is_refused(tmp_path):
+    (tmp_path / "images").mkdir()
+    (tmp_path / "masks").mkdir()
+    img, truth = scene(0)
+    cv2.imwrite(str(tmp_path / "images" / "img0.png"), img)
+    cv2.imwrite(str(tmp_path / "masks" / "img0.png"), truth.astype(np.uint8) * 255)
+    before = (tmp_path / "masks" / "img0.png").read_bytes()
+    r = CliRunner().invoke(app, ["stems", str(tmp_path / "images"), "--out", str(tmp_path), "--method", "dem",
+                                 "--truth", str(tmp_path / "masks"), "-q"])
+    assert r.exit_code == 2 and "would overlap the truth folder" in r.output
+    assert (tmp_path / "masks" / "img0.png").read_bytes() == before       # the truth is untouched
+    r = CliRunner().invoke(app, ["stems", str(tmp_path / "images"), "--out", str(tmp_path / "o"), "--method", "dem",
+                                 "--truth", str(tmp_path / "masks" / "img0.png"), "-q"])
+    assert r.exit_code == 2 and "is a file, not a folder of truth masks" in r.output
+
+
+def test_rgba_and_jpeg_truth_masks_read_as_drawn():
+    from phenocli.stems.stage import truth_mask
+    _, t = scene(0)
+    g = t.astype(np.uint8) * 255
+    assert np.array_equal(truth_mask(cv2.cvtColor(g, cv2.COLOR_GRAY2BGRA)), t)      # opaque alpha everywhere
+    alpha_only = np.zeros((H, W, 4), np.uint8)
+    alpha_only[..., 3] = g
+    assert np.array_equal(truth_mask(alpha_only), t)                                # a mask drawn in alpha
+    jpeg = cv2.imdecode(cv2.imencode(".jpg", g, [cv2.IMWRITE_JPEG_QUALITY, 90])[1], cv2.IMREAD_UNCHANGED)
+    assert abs(int(truth_mask(jpeg).sum()) - int(t.sum())) <= 0.02 * t.sum()       # noise near 0 is not stem
+
+
+def test_no_scored_image_is_no_score_and_float_dem_params_take_decimals(folder, tmp_path):
+    (tmp_path / "none").mkdir()
+    out = tmp_path / "out"
+    r = CliRunner().invoke(app, ["stems", str(folder / "images"), "--out", str(out), "--method", "dem",
+                                 "--truth", str(tmp_path / "none"), "--dem-param", "t_y=25.5", "-q"])
+    assert r.exit_code == 1, r.output
+    pooled = pd.read_csv(out / "metrics.csv").set_index("frame").loc["ALL"]
+    assert np.isnan(pooled["precision"]) and np.isnan(pooled["f1"])                 # not a perfect 1.0
+
+
+def test_stem_region_sizes_count_whole_pixels():
+    m = np.zeros((300, 100), bool)
+    m[50:250, 40:50] = True
+    (r,) = stem_regions(m)
+    assert (r["length_px"], r["width_px"], r["ratio"]) == (200.0, 10.0, 20.0)
+    m = np.zeros((60, 60), bool)
+    m[10:22, 20:23] = True                      # 3 × 12 px: ratio 4.0, under DEM's 4.5
+    assert stem_regions(m, min_area_px=1)[0]["kind"] == "lateral"
+
+
+def test_a_rerun_restores_a_deleted_mask_and_drops_those_of_images_gone(folder, tmp_path, tiny_weights):
+    out = tmp_path / "out"
+    args = ["stems", str(folder / "images"), "--out", str(out), "--method", "dem,hybrid",
+            "--maskrcnn", str(tiny_weights), "--cascade", str(tiny_weights), "-q"]
+    assert CliRunner().invoke(app, args).exit_code == 0
+    (out / "masks" / "img0.png").unlink()
+    (folder / "images" / "img2.png").unlink()
+    assert CliRunner().invoke(app, args).exit_code == 0
+    assert (out / "masks" / "img0.png").exists()
+    assert not any(out.glob("masks/**/img2.png"))
+    assert set(pd.read_csv(out / "stems.csv")["frame"]) <= {"img0", "img1"}

@@ -68,7 +68,9 @@ def stem_regions(mask: np.ndarray, min_area_px: int = 30) -> list[dict]:
             continue
         ys, xs = np.nonzero(lab == k)
         pts = np.stack([xs, ys], axis=1).astype(np.float32)
-        _, (rw, rh), _ = cv2.minAreaRect(pts)
+        # the pixels' corners, not their centres: a 10 px wide stem is 10 px wide, not 9
+        corners = np.concatenate([pts, pts + (1, 0), pts + (0, 1), pts + (1, 1)]).astype(np.float32)
+        _, (rw, rh), _ = cv2.minAreaRect(corners)
         length, width = max(rw, rh), max(min(rw, rh), 1.0)
         # orientation from the principal axis of the pixels: angle of that axis from vertical
         evals, evecs = np.linalg.eigh(np.cov((pts - pts.mean(axis=0)).T))

@@ -18,6 +18,7 @@ A rerun with the same methods, weights and parameters reuses the masks already w
 from __future__ import annotations
 
 import json
+import math
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -87,10 +88,12 @@ def parse_dem_params(items: list[str]):
         if not sep or key not in known:
             raise PhenoError(None, f"--dem-param {item!r}: expected KEY=VALUE with KEY one of {', '.join(known)}")
         default = getattr(DemParams(), key)
+        # the field's declared type: a float field with a whole-number default still takes 25.5
+        kind = {"float": float, "int": int, "str": str, "bool": bool}.get(str(known[key].type), type(default))
         try:
-            values[key] = type(default)(value) if not isinstance(default, str) else value
+            values[key] = kind(value) if kind is not str else value
         except ValueError:
-            raise PhenoError(None, f"--dem-param {item!r}: {key} must be a {type(default).__name__}") from None
+            raise PhenoError(None, f"--dem-param {item!r}: {key} must be a {kind.__name__}") from None
     params = DemParams(**values)
     if params.segmentation not in ("pcnn", "otsu"):
         raise PhenoError(None, "--dem-param segmentation must be pcnn or otsu")
@@ -120,15 +123,27 @@ def truth_index(truth: Path) -> dict[str, Path]:
     return found
 
 
+def truth_mask(m: np.ndarray) -> np.ndarray:
+    """Stem pixels of a truth mask image as read (any channels, 8 or 16 bits): those above half its
+    largest value in any colour channel, so 0/255 and 0/1 label images, coloured masks and JPEG
+    masks (whose compression noise lies near 0) all read right. An alpha channel counts only when
+    the colour channels hold nothing (a mask drawn in alpha alone)."""
+    if m.ndim == 3 and m.shape[2] in (2, 4):
+        colour, alpha = m[..., :-1], m[..., -1]
+        m = colour if colour.max() > 0 else alpha
+    level = m.max(axis=2) if m.ndim == 3 else m
+    top = int(level.max())
+    return level > top / 2 if top > 0 else np.zeros(level.shape, bool)
+
+
 def _read_truth(path: Path, shape) -> np.ndarray:
-    """A truth mask: every non-zero pixel, in any channel, is stem, so 0/255, 0/1 label images and
-    coloured masks all read right. PhenoError when it cannot be read or its size is not the image's."""
+    """A truth mask (:func:`truth_mask`); PhenoError when it cannot be read or its size is not the image's."""
     m = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
     if m is None:
         raise PhenoError(path, "truth mask cannot be read")
     if m.shape[:2] != tuple(shape):
         raise PhenoError(path, f"truth mask is {m.shape[1]}×{m.shape[0]} but the image is {shape[1]}×{shape[0]}")
-    return m.any(axis=2) if m.ndim == 3 else m > 0
+    return truth_mask(m)
 
 
 def _png(mask: np.ndarray) -> bytes:
@@ -150,6 +165,21 @@ def _remove_stale(out: Path, methods: list[str], several: bool, truth: bool, ove
                 shutil.rmtree(d)
 
 
+def _forget(out: Path, name: str, state: dict) -> None:
+    """Remove an image's masks and overlay of an earlier run, and its done mark."""
+    state["done"].pop(name, None)
+    for f in [out / "masks" / f"{name}.png", out / "overlays" / f"{name}.png",
+              *(out / "masks").glob(f"*/{name}.png")]:
+        f.unlink(missing_ok=True)
+
+
+def _remove_unlisted(out: Path, names: set[str], state: dict) -> None:
+    """Forget the images an earlier run into ``out`` saw that the input no longer holds."""
+    seen = set(state["done"]) | {p.stem for p in (out / "masks").glob("*.png")}
+    for name in sorted(seen - names):
+        _forget(out, name, state)
+
+
 def run_stems(input: Path, out: Path, methods: list[str], *, truth: Path | None = None, overlays: bool = False,
               maskrcnn: Path | None = None, cascade: Path | None = None, score_threshold: float = 0.5,
               dem_params=None, force: bool = False, progress: bool = False,
@@ -160,7 +190,22 @@ def run_stems(input: Path, out: Path, methods: list[str], *, truth: Path | None 
     from .dem import DemParams
     images = find_images(input)
     if truth is not None and not Path(truth).is_dir():
-        raise PhenoError(truth, "truth folder does not exist")
+        raise PhenoError(truth, "is a file, not a folder of truth masks" if Path(truth).is_file()
+                         else "truth folder does not exist")
+    out = Path(out)
+    if out.exists() and not out.is_dir():
+        raise PhenoError(out, "--out exists and is not a folder")
+    blocked = next((a for a in out.resolve().parents if a.exists() and not a.is_dir()), None)
+    if blocked is not None:
+        raise PhenoError(out, f"cannot create --out: {blocked} is a file, not a folder")
+    # OUT/masks/ is rewritten and cleared of other runs' folders: never over the user's own data
+    written = (out / "masks").resolve()
+    for what, folder in (("the truth folder", truth), ("the input folder", input)):
+        if folder is None:
+            continue
+        f = Path(folder).resolve()
+        if written == f or written in f.parents:
+            raise PhenoError(out, f"--out's masks/ would overlap {what} ({folder}): give another --out")
     truths = truth_index(Path(truth)) if truth is not None else {}
     need = needed_models(methods)
     paths = {k: _weights(maskrcnn if k == "maskrcnn" else cascade, k) for k in need}
@@ -170,16 +215,19 @@ def run_stems(input: Path, out: Path, methods: list[str], *, truth: Path | None 
     dem_params = dem_params or DemParams()
     key = json.dumps({"methods": methods, "weights": {k: sha256_file(p) for k, p in paths.items()},
                       "dem": vars(dem_params), "score_threshold": score_threshold}, sort_keys=True, default=str)
-    out = Path(out)
     state_path = out / ".phenocli" / "stems_state.json"
     state = json.loads(state_path.read_text()) if state_path.is_file() and not force else {}
     if state.get("key") != key:
         state = {"key": key, "done": {}}
+        # the reports describe the earlier settings: gone before the first mask of these is written
+        for name in ("run.json", "stems.csv", "metrics.csv"):
+            (out / name).unlink(missing_ok=True)
     # the key is on disk before any mask of this run is, and each image is marked done only after
     # its masks are: a run killed half-way can never pass another run's masks off as its own
     atomic_write_json(state, state_path)
     several = len(methods) > 1
     _remove_stale(out, methods, several, truth is not None, overlays)
+    _remove_unlisted(out, {p.stem for p in images}, state)
     res = StemsResult()
     rows, metric_rows = [], []
     pooled = {m: [0, 0, 0] for m in methods}
@@ -189,12 +237,15 @@ def run_stems(input: Path, out: Path, methods: list[str], *, truth: Path | None 
             image = read_image(path)
         except PhenoError as exc:
             res.failures.append((name, str(exc)))
+            _forget(out, name, state)       # its masks from an earlier run are not this image's
             continue
         sig = f"{path.stat().st_size}:{path.stat().st_mtime_ns}"
         targets = {m: out / "masks" / (f"{m}/{name}.png" if several else f"{name}.png") for m in methods}
         masks = None
+        if several:
+            targets["_first"] = out / "masks" / f"{name}.png"   # the first method's, also written at the top
         if state["done"].get(name) == sig and all(t.is_file() for t in targets.values()):
-            masks = {m: cv2.imread(str(t), cv2.IMREAD_GRAYSCALE) for m, t in targets.items()}
+            masks = {m: cv2.imread(str(t), cv2.IMREAD_GRAYSCALE) for m, t in targets.items() if m in methods}
             if all(v is not None for v in masks.values()):
                 masks = {m: v > 127 for m, v in masks.items()}
                 res.reused += 1
@@ -203,9 +254,7 @@ def run_stems(input: Path, out: Path, methods: list[str], *, truth: Path | None 
         if masks is None:
             masks = recognise_stems(image, methods, models, dem_params)
             for m, t in targets.items():
-                atomic_write_bytes(t, _png(masks[m]))
-            if several:
-                atomic_write_bytes(out / "masks" / f"{name}.png", _png(masks[methods[0]]))
+                atomic_write_bytes(t, _png(masks[methods[0] if m == "_first" else m]))
             state["done"][name] = sig
             atomic_write_json(state, state_path)
         res.images += 1
@@ -233,10 +282,12 @@ def run_stems(input: Path, out: Path, methods: list[str], *, truth: Path | None 
     cols = ["frame", "method", "stem_id", "area_px", "x1", "y1", "x2", "y2", "length_px", "width_px", "ratio", "kind"]
     atomic_write_csv(pd.DataFrame(rows, columns=cols), out / "stems.csv")
     res.outputs.append(out / "stems.csv")
+    scored = {r["frame"] for r in metric_rows}
     if truth is not None:
         for m in methods:
             tp, fp, fn = pooled[m]
-            p, r, f1 = precision_recall_f1(tp, fp, fn)
+            # "nothing to find, nothing found" is perfect for one image, but no image scored is no score
+            p, r, f1 = precision_recall_f1(tp, fp, fn) if scored else (math.nan,) * 3
             metric_rows.append({"frame": "ALL", "method": m, "tp": tp, "fp": fp, "fn": fn,
                                 "precision": p, "recall": r, "f1": f1})
             res.totals[m] = {"precision": p, "recall": r, "f1": f1, "tp": tp, "fp": fp, "fn": fn}

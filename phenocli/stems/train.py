@@ -37,6 +37,7 @@ from ..models.maskrcnn import build_stem_maskrcnn, stem_mask
 from ..models.weights import save_weights
 from ..training.datasets import split
 from ..runner import read_image
+from .stage import truth_mask
 from ..training.engine import train_one_epoch
 
 KIND = "stem_maskrcnn"
@@ -76,7 +77,7 @@ def load_stem_set(folder: Path | str) -> list[dict]:
         truth = cv2.imread(str(m), cv2.IMREAD_UNCHANGED)
         if truth is None:
             raise PhenoError(m, "mask cannot be read")
-        truth = truth.any(axis=2) if truth.ndim == 3 else truth > 0
+        truth = truth_mask(truth)          # as the evaluation reads it: RGBA, JPEG and 0/1 masks alike
         n, lab = cv2.connectedComponents(truth.astype(np.uint8))
         masks = np.array([lab == k for k in range(1, n) if (lab == k).sum() >= 30], bool).reshape(-1, *truth.shape)
         samples.append({"name": p.stem, "image": image, "masks": masks, "truth": truth})
