@@ -13,6 +13,7 @@ Optional: ``disparity/NAME.npy|.pfm|.tif|.tiff`` (float32 pixels) or ``depth/NAM
 from __future__ import annotations
 
 import math
+import os
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -69,31 +70,68 @@ def frame_name_of(file_name: str) -> str:
 
 
 def _read_table(path: Path) -> pd.DataFrame:
-    """A CSV with every column read as text first, so frame names like 0001 keep their zeros."""
+    """A CSV with every column read as text first, so frame names like 0001 keep their zeros.
+
+    Headers and cells may have spaces after the commas; a semicolon-separated file with decimal
+    commas (as Excel writes CSV in much of Europe) is read as such; a row with more fields than the
+    header is an error naming its line, where pandas would silently shift the columns.
+    """
+    import csv
     try:
-        return pd.read_csv(path, dtype=str, keep_default_na=False)
-    except Exception as exc:  # pandas raises many types for a bad CSV
-        raise PhenoError(path, f"cannot read CSV: {str(exc).splitlines()[0]}") from None
+        with open(path, newline="", encoding="utf-8-sig") as fh:
+            lines = fh.read().splitlines()
+    except (OSError, UnicodeDecodeError) as exc:
+        raise PhenoError(path, f"cannot read CSV: {exc}") from None
+    head = lines[0] if lines else ""
+    sep = ";" if ";" in head and "," not in head else ","
+    rows = list(csv.reader(lines, delimiter=sep, skipinitialspace=True))
+    if not rows:
+        raise PhenoError(path, "cannot read CSV: the file is empty")
+    header = [h.strip() for h in rows[0]]
+    body = []
+    for k, r in enumerate(rows[1:], start=2):
+        if not any(c.strip() for c in r):
+            continue                                         # a blank line
+        if len(r) > len(header) and not any(c.strip() for c in r[len(header):]):
+            r = r[:len(header)]                              # trailing commas
+        if len(r) != len(header):
+            raise PhenoError(path, f"line {k} has {len(r)} fields but the header has {len(header)}")
+        cells = [c.strip() for c in r]
+        if sep == ";":
+            cells = [c.replace(",", ".") for c in cells]     # decimal commas
+        body.append(cells)
+    return pd.DataFrame(body, columns=header, dtype=str)
 
 
-def _images_in(folder: Path) -> dict[str, Path]:
+def _files_in(folder: Path, exts, skipped: list | None = None, what: str = "image") -> dict[str, Path]:
+    """Files directly in ``folder`` with one of ``exts`` (any case), keyed by stem. Two files of one
+    stem (a.jpg and a.png) are ambiguous and a link to nothing is missing data: with ``skipped``
+    both are recorded there (and left out) rather than dropped without a word."""
+    found: dict[str, list[Path]] = {}
+    if not folder.is_dir():
+        return {}
+    for p in sorted(folder.iterdir()):
+        if p.name.startswith(".") or p.suffix.lower() not in exts:
+            continue
+        if p.is_symlink() and not p.exists():
+            if skipped is not None:
+                skipped.append(Skipped(p, f"broken link to {os.readlink(p)}", p.stem))
+            continue
+        if p.is_file():
+            found.setdefault(p.stem, []).append(p)
+    out = {}
+    for stem, paths in found.items():
+        if len(paths) > 1 and skipped is not None:
+            skipped.append(Skipped(paths[0], f"{len(paths)} {what} files named {stem} "
+                                             f"({', '.join(q.name for q in paths)}): which one is meant?", stem))
+            continue
+        out[stem] = paths[0]
+    return out
+
+
+def _images_in(folder: Path, skipped: list | None = None) -> dict[str, Path]:
     """Image files directly in ``folder`` keyed by stem (any case of the extension)."""
-    found: dict[str, Path] = {}
-    if not folder.is_dir():
-        return found
-    for p in sorted(folder.iterdir()):
-        if p.is_file() and not p.name.startswith(".") and p.suffix.lower() in IMAGE_EXTS:
-            found.setdefault(p.stem, p)
-    return found
-
-
-def _first_existing(folder: Path, name: str, exts: tuple[str, ...]) -> Path | None:
-    if not folder.is_dir():
-        return None
-    for p in sorted(folder.iterdir()):
-        if p.is_file() and p.stem == name and p.suffix.lower() in exts:
-            return p
-    return None
+    return _files_in(folder, IMAGE_EXTS, skipped)
 
 
 def discover(root: Path) -> Discovery:
@@ -106,7 +144,10 @@ def discover(root: Path) -> Discovery:
     disc = Discovery(root=root)
     pairs: dict[str, tuple[Path, Path]] = {}
 
-    lefts, rights = _images_in(root / "left"), _images_in(root / "right")
+    lefts, rights = _images_in(root / "left", disc.skipped), _images_in(root / "right", disc.skipped)
+    ambiguous = {s.name for s in disc.skipped}
+    lefts = {k: v for k, v in lefts.items() if k not in ambiguous}
+    rights = {k: v for k, v in rights.items() if k not in ambiguous}
     for name, lp in lefts.items():
         if name in rights:
             pairs[name] = (lp, rights[name])
@@ -116,7 +157,7 @@ def discover(root: Path) -> Discovery:
         if name not in lefts:
             disc.skipped.append(Skipped(rp, "no left image left/" + name + ".*", name))
 
-    side = _images_in(root)
+    side = _images_in(root, disc.skipped)
     by_lower = {stem.lower(): p for stem, p in side.items()}
     for stem, p in side.items():
         low = stem.lower()
@@ -132,11 +173,15 @@ def discover(root: Path) -> Discovery:
         elif low.endswith("_right") and (low[:-6] + "_left") not in by_lower:
             disc.skipped.append(Skipped(p, f"no left image {stem[:-6]}_left.*", stem[:-6]))
 
+    # listed once (a lookup per frame made discovery quadratic: minutes for 10 000 frames)
+    disps = _files_in(root / "disparity", DISPARITY_EXTS, disc.skipped, "disparity")
+    depths = _files_in(root / "depth", (".png",), disc.skipped, "depth")
+    unusable = {s.name for s in disc.skipped if s.path.parent in (root / "disparity", root / "depth")}
     for name in sorted(pairs):
+        if name in unusable:
+            continue                      # its disparity or depth file is ambiguous or a broken link
         lp, rp = pairs[name]
-        disp = _first_existing(root / "disparity", name, DISPARITY_EXTS)
-        depth = _first_existing(root / "depth", name, (".png",))
-        disc.frames.append(Frame(name, lp, rp, disp, depth))
+        disc.frames.append(Frame(name, lp, rp, disps.get(name), depths.get(name)))
 
     for csv_name in ("frames.csv", "plots.csv"):
         p = root / csv_name
@@ -187,15 +232,15 @@ def read_frame_positions(path: Path) -> dict[str, float]:
         return {}
     if "position_m" in table.columns:
         pos = pd.to_numeric(table["position_m"], errors="coerce")
-        bad = names[pos.isna()].tolist()
+        bad = names[~np.isfinite(pos.to_numpy(float))].tolist()
         if bad:
-            raise PhenoError(path, f"position_m is not a number for frame {bad[0]}")
+            raise PhenoError(path, f"position_m is not a finite number for frame {bad[0]}")
         return dict(zip(names, pos.astype(float)))
     if {"latitude", "longitude"} <= set(table.columns):
         lat = pd.to_numeric(table["latitude"], errors="coerce").to_numpy()
         lon = pd.to_numeric(table["longitude"], errors="coerce").to_numpy()
-        if np.isnan(lat).any() or np.isnan(lon).any():
-            raise PhenoError(path, "latitude/longitude has a value that is not a number")
+        if not (np.isfinite(lat).all() and np.isfinite(lon).all()):
+            raise PhenoError(path, "latitude/longitude has a value that is not a finite number")
         return dict(zip(names, positions_from_latlon(lat, lon)))
     raise PhenoError(path, "needs column 'position_m' or columns 'latitude' and 'longitude'")
 
@@ -208,8 +253,9 @@ def read_plots(path: Path) -> pd.DataFrame:
         raise PhenoError(path, f"missing column(s) {', '.join(missing)}")
     for col in ("start_m", "end_m"):
         table[col] = pd.to_numeric(table[col], errors="coerce")
-        if table[col].isna().any():
-            raise PhenoError(path, f"{col} is not a number in row {int(table[col].isna().to_numpy().argmax()) + 2}")
+        bad = ~np.isfinite(table[col].to_numpy(float))
+        if bad.any():
+            raise PhenoError(path, f"{col} is not a finite number in row {int(bad.argmax()) + 2}")
     bad = table[table["end_m"] <= table["start_m"]]
     if len(bad):
         raise PhenoError(path, f"plot {bad['plot_id'].iloc[0]} has end_m <= start_m")

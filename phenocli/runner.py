@@ -214,6 +214,17 @@ class Run:
         calibration is it for another camera.
         """
         if self.calib.image_size is None:
+            # a calibration that names no size takes the frames': the most common of the first few,
+            # not simply the first (a preview or test shot that sorts first would fail every real frame)
+            sizes = []
+            for frame in self.disc.frames:
+                img = cv2.imread(str(frame.left), cv2.IMREAD_UNCHANGED)
+                if img is not None:
+                    sizes.append((img.shape[1], img.shape[0]))
+                if len(sizes) == 2 * tries - 1:
+                    break
+            if sizes:
+                self.calib.fix_image_size(max(dict.fromkeys(sizes), key=sizes.count))
             return
         first = None
         for frame in self.disc.frames:
@@ -390,7 +401,8 @@ class Run:
             self._fail(frame, stage, exc.path, exc.problem)
         except Exception as exc:  # one bad frame must not end a batch of thousands
             last = traceback.extract_tb(exc.__traceback__)[-1]
-            self._fail(frame, stage, frame.left, f"{type(exc).__name__}: {exc} (at {Path(last.filename).name}:{last.lineno})")
+            text = " ".join(str(exc).split())        # one line: OpenCV's messages span several
+            self._fail(frame, stage, frame.left, f"{type(exc).__name__}: {text} (at {Path(last.filename).name}:{last.lineno})")
 
     def _fail(self, frame: Frame, stage: str, path, problem: str) -> None:
         self.result.failures.append({"frame": frame.name, "stage": stage, "file": str(path or ""), "problem": problem})

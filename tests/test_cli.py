@@ -444,3 +444,16 @@ def test_places_along_a_long_row_keep_their_hundredth_of_a_millimetre(tmp_path):
     assert back["position_m"].iloc[0] == pytest.approx(1234.56789, abs=1e-6)     # 6 digits would give 1234.57
     assert back["position_m"].iloc[1] == pytest.approx(0.0442344, abs=1e-9) and np.isnan(back["position_m"].iloc[2])
     assert (tmp_path / "t.csv").read_text().splitlines()[1] == "1234.56789,9.23254"
+
+
+def test_a_calibration_without_size_takes_the_frames_common_size_not_the_first(folder):
+    inp, coco, out = folder
+    calib = inp / "calibration" / "calib.yaml"
+    calib.write_text("\n".join(l for l in calib.read_text().splitlines() if not l.startswith("image_")) + "\n")
+    for side in ("left", "right"):                     # a preview shot that sorts before the real frames
+        cv2.imwrite(str(inp / side / "a_preview.png"), np.zeros((300, 320, 3), np.uint8))
+    r = invoke("width", inp, "-d", coco, "-o", out, "-q")
+    assert r.exit_code == 1
+    fail = pd.read_csv(out / "failures.csv")
+    assert list(fail["frame"]) == ["a_preview"] and "is 320×300" in fail.loc[0, "problem"]
+    assert len(pd.read_csv(out / "stalks.csv")) == 3

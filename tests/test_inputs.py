@@ -87,3 +87,43 @@ def test_overlapping_plots_are_refused(tmp_path):
     q.write_text("plot_id,start_m,end_m\nA,0,2\nB,1.5,3\n")
     with pytest.raises(PhenoError, match="plots A and B overlap"):
         read_plots(q)
+
+
+# ---- tables and folders as field drives hold them ---------------------------------------------
+
+def test_frames_and_plots_tables_as_spreadsheets_write_them(tmp_path):
+    from phenocli.errors import PhenoError
+    from phenocli.inputs import read_frame_positions, read_plots
+    f = tmp_path / "frames.csv"
+    f.write_text("frame, position_m\nf0, 0.5\nf1, 0.75,\n")                     # spaces, a trailing comma
+    assert read_frame_positions(f) == {"f0": 0.5, "f1": 0.75}
+    f.write_text("frame;position_m\r\nf0;0,5\r\nf1;1,25\r\n")                    # European Excel
+    assert read_frame_positions(f) == {"f0": 0.5, "f1": 1.25}
+    f.write_text("frame,position_m\nf0,0.0,12.5\n")                             # a field too many
+    with pytest.raises(PhenoError, match="line 2 has 3 fields but the header has 2"):
+        read_frame_positions(f)
+    f.write_text("frame,position_m\nf0,inf\n")
+    with pytest.raises(PhenoError, match="not a finite number for frame f0"):
+        read_frame_positions(f)
+    p = tmp_path / "plots.csv"
+    p.write_text("plot_id, start_m, end_m\nP1, -inf, 0.1\n")
+    with pytest.raises(PhenoError, match="start_m is not a finite number in row 2"):
+        read_plots(p)
+
+
+def test_ambiguous_and_broken_inputs_are_listed_not_dropped(tmp_path):
+    import os
+
+    from phenocli.inputs import discover
+    for side in ("left", "right"):
+        (tmp_path / side).mkdir()
+        for name in ("a", "b"):
+            (tmp_path / side / f"{name}.png").write_bytes(b"x")
+    (tmp_path / "left" / "a.jpg").write_bytes(b"y")                       # a.png and a.jpg: which one?
+    for side in ("left", "right"):
+        os.symlink(tmp_path / "nowhere.png", tmp_path / side / "c.png")     # a link to nothing
+    disc = discover(tmp_path)
+    assert [f.name for f in disc.frames] == ["b"]
+    why = {(s.name, s.path.name): s.reason for s in disc.skipped}
+    assert "which one is meant" in why[("a", "a.jpg")]
+    assert why[("c", "c.png")].startswith("broken link to")

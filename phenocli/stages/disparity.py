@@ -128,6 +128,9 @@ def validate_params(params: dict) -> list[str]:
 
     if "num_disparities" in typed_ok and (p["num_disparities"] <= 0 or p["num_disparities"] % 16):
         bad("num_disparities", "must be a positive multiple of 16")
+    elif "num_disparities" in typed_ok and p["num_disparities"] > 1024:
+        # SGBM's cost volume is width × height × this: 1280×960×1024 is already 2.5 GB
+        bad("num_disparities", "must be at most 1024")
     if "block_size" in typed_ok and not (1 <= p["block_size"] <= 11 and p["block_size"] % 2 == 1):
         bad("block_size", "must be odd and between 1 and 11")
     if "p1" in typed_ok and p["p1"] < 0:
