@@ -301,3 +301,15 @@ def test_iuhm_beats_plain_sgbm():
     ours = bench.metrics(compute_disparity(left, right, bench.IUHM_PARAMS), gt)
     assert ours["epe"] < plain["epe"]
     assert ours["epe_f"] < plain["epe_f"]  # also with holes filled: not just by dropping pixels
+
+
+def test_row_offset_auto_is_not_fooled_by_a_repeated_texture():
+    # frame_0006 of the example is rectified exactly; over the whole image phase correlation peaks
+    # at a false 8 px vertical shift there (rows of leaves), which would halve the valid disparity
+    import cv2
+    from pathlib import Path
+    ex = Path(__file__).resolve().parents[1] / "examples" / "sorghum_row"
+    left, right = (cv2.imread(str(ex / side / "frame_0006.jpg")) for side in ("left", "right"))
+    assert abs(estimate_row_offset(left, right)) < 0.5
+    shifted = cv2.warpAffine(right, np.float32([[1, 0, 0], [0, 1, 2.5]]), (right.shape[1], right.shape[0]))
+    assert abs(estimate_row_offset(left, shifted) - 2.5) < 0.3

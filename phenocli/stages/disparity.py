@@ -178,20 +178,36 @@ def _gray_f32(img: np.ndarray) -> np.ndarray:
     return img.astype(np.float32)
 
 
-def estimate_row_offset(left: np.ndarray, right: np.ndarray, max_abs_px: float = 16.0) -> float:
+def estimate_row_offset(left: np.ndarray, right: np.ndarray, max_abs_px: float = 16.0,
+                        grid: tuple[int, int] = (3, 4)) -> float:
     """Residual vertical misalignment of a rectified pair, in pixels.
 
-    Returns dy such that right row ``y + dy`` matches left row ``y`` (0.0 when the phase
-    correlation peak is too weak or implausibly large to trust).  Phase correlation
-    finds the dominant 2-D translation; its horizontal part is some mean disparity and
-    is ignored, its vertical part should be 0 for a well-rectified pair.
+    Returns dy such that right row ``y + dy`` matches left row ``y`` (0.0 when it cannot be told).
+    Phase correlation finds the dominant 2-D translation; its horizontal part is some mean
+    disparity and is ignored, its vertical part should be 0 for a well-rectified pair. Over the
+    whole image a repeated texture (rows of leaves) can win with a false vertical shift (8 px on
+    a pair with none), so the whole image's value, the finer one, is taken only where a grid of
+    tiles bears it out: within a pixel of their middle half (the tiles differ where the offset
+    drifts across the image); else the tiles' median.
     """
     a, b = _gray_f32(left), _gray_f32(right)
-    window = cv2.createHanningWindow((a.shape[1], a.shape[0]), cv2.CV_32F)
-    (_, dy), response = cv2.phaseCorrelate(a, b, window)
-    if response < 0.03 or abs(dy) > max_abs_px:
+    h, w = a.shape
+    th, tw = h // grid[0], w // grid[1]
+    dys = []
+    if th >= 16 and tw >= 16:
+        win = cv2.createHanningWindow((tw, th), cv2.CV_32F)
+        for i in range(grid[0]):
+            for j in range(grid[1]):
+                (_, dy), response = cv2.phaseCorrelate(a[i * th:(i + 1) * th, j * tw:(j + 1) * tw],
+                                                       b[i * th:(i + 1) * th, j * tw:(j + 1) * tw], win)
+                if response >= 0.05 and abs(dy) <= max_abs_px:
+                    dys.append(dy)
+    if len(dys) < 3:
         return 0.0
-    return float(dy)
+    q25, q50, q75 = (float(v) for v in np.percentile(dys, [25, 50, 75]))
+    window = cv2.createHanningWindow((w, h), cv2.CV_32F)
+    (_, dy), response = cv2.phaseCorrelate(a, b, window)
+    return float(dy) if response >= 0.03 and q25 - 1.0 <= dy <= q75 + 1.0 else q50
 
 
 def _shift_rows(img: np.ndarray, dy: float) -> np.ndarray:
