@@ -230,6 +230,9 @@ def read_frame_positions(path: Path) -> dict[str, float]:
     names = table["frame"].map(frame_name_of)
     if len(table) == 0:
         return {}
+    twice = names[names.duplicated()].tolist()
+    if twice:   # which of the two places is the frame's? the later row would silently win
+        raise PhenoError(path, f"frame {twice[0]} appears more than once")
     if "position_m" in table.columns:
         pos = pd.to_numeric(table["position_m"], errors="coerce")
         bad = names[~np.isfinite(pos.to_numpy(float))].tolist()
@@ -251,6 +254,11 @@ def read_plots(path: Path) -> pd.DataFrame:
     missing = [c for c in ("plot_id", "start_m", "end_m") if c not in table.columns]
     if missing:
         raise PhenoError(path, f"missing column(s) {', '.join(missing)}")
+    ids = table["plot_id"].str.strip()
+    if (ids == "").any():
+        raise PhenoError(path, f"plot_id is empty in row {int((ids == '').to_numpy().argmax()) + 2}")
+    if ids.duplicated().any():
+        raise PhenoError(path, f"plot {ids[ids.duplicated()].iloc[0]} appears more than once")
     for col in ("start_m", "end_m"):
         table[col] = pd.to_numeric(table[col], errors="coerce")
         bad = ~np.isfinite(table[col].to_numpy(float))

@@ -127,3 +127,16 @@ def test_ambiguous_and_broken_inputs_are_listed_not_dropped(tmp_path):
     why = {(s.name, s.path.name): s.reason for s in disc.skipped}
     assert "which one is meant" in why[("a", "a.jpg")]
     assert why[("c", "c.png")].startswith("broken link to")
+
+
+def test_a_frame_or_plot_listed_twice_is_an_error(tmp_path):
+    from phenocli.errors import PhenoError
+    from phenocli.inputs import read_frame_positions, read_plots
+    f = tmp_path / "frames.csv"
+    f.write_text("frame,position_m\nf0,0.0\nf0.png,0.5\n")
+    with pytest.raises(PhenoError, match="frame f0 appears more than once"):
+        read_frame_positions(f)
+    p = tmp_path / "plots.csv"
+    p.write_text("plot_id,start_m,end_m\nP1,0,1\nP1,1,2\n")
+    with pytest.raises(PhenoError, match="plot P1 appears more than once"):
+        read_plots(p)
