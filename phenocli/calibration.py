@@ -621,7 +621,15 @@ def _read_yaml(path: Path, text: str) -> Any:
 
 def _read_filestorage(path: Path) -> Any:
     try:
-        fs = cv2.FileStorage(str(path), cv2.FILE_STORAGE_READ)
+        data = Path(path).read_bytes()
+    except OSError as exc:
+        raise PhenoError(path, f"cannot read: {exc.strerror or exc}") from None
+    try:
+        if data.startswith(b"\xef\xbb\xbf"):   # a UTF-8 BOM (Windows editors): OpenCV's parser stops at it
+            fs = cv2.FileStorage(data[3:].decode("utf-8", "replace"),
+                                 cv2.FILE_STORAGE_READ | cv2.FILE_STORAGE_MEMORY)
+        else:
+            fs = cv2.FileStorage(str(path), cv2.FILE_STORAGE_READ)
     except (cv2.error, SystemError) as exc:  # the binding wraps parse errors in SystemError
         cause = exc.__cause__ or exc
         text = str(cause)

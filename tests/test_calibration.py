@@ -606,3 +606,13 @@ def test_empty_directory(tmp_path):
     with pytest.raises(PhenoError) as err:
         load_calibration(tmp_path)
     assert str(err.value).startswith(f"calibration: no calibration found in {tmp_path} (looked for left.yaml+right.yaml")
+
+
+@pytest.mark.parametrize("suffix", [".yaml", ".xml"])
+def test_an_opencv_file_saved_with_a_bom_reads_as_without(tmp_path, rig, suffix):
+    plain = write_opencv(tmp_path / "a" / f"stereo{suffix}", rig, rectified=False, size_style="width_height")
+    bom = tmp_path / "b" / f"stereo{suffix}"
+    bom.parent.mkdir()
+    bom.write_bytes(b"\xef\xbb\xbf" + plain.read_bytes())      # as Notepad saves UTF-8
+    a, b = load_calibration(plain.parent), load_calibration(bom.parent)
+    assert (a.fx, a.cx, a.baseline_m, a.image_size) == (b.fx, b.cx, b.baseline_m, b.image_size)
