@@ -91,24 +91,31 @@ def test_overlapping_plots_are_refused(tmp_path):
 
 # ---- tables and folders as field drives hold them ---------------------------------------------
 
-def test_frames_and_plots_tables_as_spreadsheets_write_them(tmp_path):
-    from phenocli.errors import PhenoError
-    from phenocli.inputs import read_frame_positions, read_plots
+def test_frames_tables_as_spreadsheets_write_them(tmp_path):
+    from phenocli.inputs import read_frame_positions
     f = tmp_path / "frames.csv"
     f.write_text("frame, position_m\nf0, 0.5\nf1, 0.75,\n")                     # spaces, a trailing comma
     assert read_frame_positions(f) == {"f0": 0.5, "f1": 0.75}
     f.write_text("frame;position_m\r\nf0;0,5\r\nf1;1,25\r\n")                    # European Excel
     assert read_frame_positions(f) == {"f0": 0.5, "f1": 1.25}
-    f.write_text("frame,position_m\nf0,0.0,12.5\n")                             # a field too many
-    with pytest.raises(PhenoError, match="line 2 has 3 fields but the header has 2"):
-        read_frame_positions(f)
-    f.write_text("frame,position_m\nf0,inf\n")
-    with pytest.raises(PhenoError, match="not a finite number for frame f0"):
-        read_frame_positions(f)
-    p = tmp_path / "plots.csv"
-    p.write_text("plot_id, start_m, end_m\nP1, -inf, 0.1\n")
-    with pytest.raises(PhenoError, match="start_m is not a finite number in row 2"):
-        read_plots(p)
+
+
+@pytest.mark.parametrize("name, text, expected", [
+    ("frames.csv", "frame,position_m\nf0,0.0,12.5\n", "line 2 has 3 fields but the header has 2"),
+    ("frames.csv", "frame,position_m\nf0,inf\n", "not a finite number for frame f0"),
+    ("frames.csv", "frame,position_m\nf0,0.0\nf0.png,0.5\n", "frame f0 appears more than once"),
+    ("plots.csv", "plot_id, start_m, end_m\nP1, -inf, 0.1\n", "start_m is not a finite number in row 2"),
+    ("plots.csv", "plot_id,start_m,end_m\nP1,0,1\nP1,1,2\n", "plot P1 appears more than once"),
+    ("plots.csv", "plot_id,start_m,end_m\n,0,1\n", "plot_id is empty in row 2"),
+])
+def test_tables_a_count_cannot_trust_are_one_line_errors(tmp_path, name, text, expected):
+    from phenocli.errors import PhenoError
+    from phenocli.inputs import read_frame_positions, read_plots
+    f = tmp_path / name
+    f.write_text(text)
+    with pytest.raises(PhenoError, match=expected) as exc:
+        (read_frame_positions if name == "frames.csv" else read_plots)(f)
+    assert exc.value.path == f
 
 
 def test_ambiguous_and_broken_inputs_are_listed_not_dropped(tmp_path):
@@ -127,16 +134,3 @@ def test_ambiguous_and_broken_inputs_are_listed_not_dropped(tmp_path):
     why = {(s.name, s.path.name): s.reason for s in disc.skipped}
     assert "which one is meant" in why[("a", "a.jpg")]
     assert why[("c", "c.png")].startswith("broken link to")
-
-
-def test_a_frame_or_plot_listed_twice_is_an_error(tmp_path):
-    from phenocli.errors import PhenoError
-    from phenocli.inputs import read_frame_positions, read_plots
-    f = tmp_path / "frames.csv"
-    f.write_text("frame,position_m\nf0,0.0\nf0.png,0.5\n")
-    with pytest.raises(PhenoError, match="frame f0 appears more than once"):
-        read_frame_positions(f)
-    p = tmp_path / "plots.csv"
-    p.write_text("plot_id,start_m,end_m\nP1,0,1\nP1,1,2\n")
-    with pytest.raises(PhenoError, match="plot P1 appears more than once"):
-        read_plots(p)
