@@ -10,6 +10,8 @@ import tempfile
 from pathlib import Path
 from typing import BinaryIO, Callable
 
+from .errors import PhenoError
+
 
 def atomic_write(path: str | Path, write: Callable[[BinaryIO], object]) -> None:
     """Call ``write(binary file)`` on a temporary file in ``path``'s folder, then rename it to ``path``."""
@@ -30,3 +32,14 @@ def atomic_write(path: str | Path, write: Callable[[BinaryIO], object]) -> None:
 
 def atomic_write_bytes(path: str | Path, data: bytes) -> None:
     atomic_write(path, lambda fh: fh.write(data))
+
+
+def check_out_folder(out: str | Path) -> None:
+    """PhenoError naming ``out`` unless it is, or can become, a folder: an existing file, or a file
+    where one of its parent folders should be, is found before any work rather than after it."""
+    out = Path(out)
+    if out.exists() and not out.is_dir():
+        raise PhenoError(out, "--out exists and is not a folder")
+    blocked = next((p for p in out.resolve().parents if p.exists() and not p.is_dir()), None)
+    if blocked is not None:
+        raise PhenoError(out, f"cannot create --out: {blocked} is a file, not a folder")

@@ -23,9 +23,9 @@ OUTPUTS = ("metrics.csv", "width_errors.csv", "plots.csv", "width_scatter.png", 
            "counts_per_plot.png", "evaluation.json")
 
 
-def check_truth_coco(path: Path) -> None:
-    """PhenoError naming ``path`` unless it is a COCO file the evaluation can read (images with id,
-    file_name, width and height; annotations with a bbox on a listed image)."""
+def check_truth_coco(path: Path) -> dict:
+    """The parsed COCO truth; PhenoError naming ``path`` unless the evaluation can read it (images
+    with id, file_name, width and height; annotations with a bbox on a listed image)."""
     from .errors import PhenoError
     path = Path(path)
     if not path.is_file():
@@ -51,6 +51,7 @@ def check_truth_coco(path: Path) -> None:
             raise PhenoError(path, f"annotations[{i}] is on image_id {a.get('image_id')!r}, which images does not list")
         if "id" not in a:
             raise PhenoError(path, f"annotations[{i}] has no id")
+    return data
 
 
 def read_truth_row(path: Path) -> pd.DataFrame:
@@ -226,7 +227,7 @@ def evaluate_run(run_dir: Path, truth_coco: Path, row_csv: Path | None, out: Pat
     """
     import cv2
 
-    from .atomic import atomic_write_bytes
+    from .atomic import atomic_write_bytes, check_out_folder
     from .errors import PhenoError
     from .plots import histogram, paired_bars, scatter_vs_truth
     from .reports import atomic_write_csv
@@ -239,14 +240,12 @@ def evaluate_run(run_dir: Path, truth_coco: Path, row_csv: Path | None, out: Pat
     if not (run_dir / "detections.json").exists() and not stalks_path.exists():
         raise PhenoError(run_dir, "not a phenocli run folder: no detections.json or stalks.csv")
     # every input checked before anything is written
-    check_truth_coco(truth_coco)
+    data = check_truth_coco(truth_coco)
     truth_row = read_truth_row(row_csv) if row_csv is not None else None
-    if out.exists() and not out.is_dir():
-        raise PhenoError(out, "--out exists and is not a folder")
+    check_out_folder(out)
     for name in OUTPUTS:   # figures of an earlier evaluation in this folder must not pass for this one's
         (out / name).unlink(missing_ok=True)
     truth = load_coco_detections(truth_coco)
-    data = json.loads(Path(truth_coco).read_text())
     sizes = {frame_name_of(im["file_name"]): (im["height"], im["width"]) for im in data["images"]}
     if (run_dir / "detections.json").exists():
         pred = load_coco_detections(run_dir / "detections.json")

@@ -19,7 +19,7 @@ import pandas as pd
 from tqdm import tqdm
 
 from . import disparity_io
-from .atomic import atomic_write_bytes
+from .atomic import atomic_write_bytes, check_out_folder
 from .calibration import StereoCalibration, load_calibration
 from .detections import Detection, load_detections, read_frame_detections, write_coco, write_frame_detections
 from .errors import FrameError, PhenoError
@@ -143,14 +143,10 @@ class Run:
     def __init__(self, pipeline: Pipeline, opts: RunOptions):
         self.pipeline, self.opts = pipeline, opts
         self.out = Path(opts.out)
-        if self.out.exists() and not self.out.is_dir():
-            raise PhenoError(self.out, "--out exists and is not a folder")
+        check_out_folder(self.out)
         if self.out.resolve() == Path(opts.input).resolve():
             raise PhenoError(self.out, "--out is the input folder: the reports would overwrite its frames.csv, "
                                        "plots.csv and disparity/; give another folder")
-        blocked = next((a for a in self.out.resolve().parents if a.exists() and not a.is_dir()), None)
-        if blocked is not None:
-            raise PhenoError(self.out, f"cannot create --out: {blocked} is a file, not a folder")
         self.disc: Discovery = discover(Path(opts.input))
         calib_path = Path(opts.calib) if opts.calib else Path(opts.input) / "calibration"
         self.calib = load_calibration(calib_path)

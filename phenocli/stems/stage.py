@@ -28,7 +28,7 @@ import numpy as np
 import pandas as pd
 
 from .. import __version__
-from ..atomic import atomic_write_bytes
+from ..atomic import atomic_write_bytes, check_out_folder
 from ..errors import PhenoError
 from ..inputs import IMAGE_EXTS
 from ..metrics import pixel_counts, precision_recall_f1
@@ -193,11 +193,7 @@ def run_stems(input: Path, out: Path, methods: list[str], *, truth: Path | None 
         raise PhenoError(truth, "is a file, not a folder of truth masks" if Path(truth).is_file()
                          else "truth folder does not exist")
     out = Path(out)
-    if out.exists() and not out.is_dir():
-        raise PhenoError(out, "--out exists and is not a folder")
-    blocked = next((a for a in out.resolve().parents if a.exists() and not a.is_dir()), None)
-    if blocked is not None:
-        raise PhenoError(out, f"cannot create --out: {blocked} is a file, not a folder")
+    check_out_folder(out)
     # OUT/masks/ is rewritten and cleared of other runs' folders: never over the user's own data
     written = (out / "masks").resolve()
     for what, folder in (("the truth folder", truth), ("the input folder", input)):
