@@ -280,7 +280,8 @@ class Run:
 
     def _is_done(self, stage: str, frame: Frame) -> bool:
         if stage == "disparity" and (frame.disparity or frame.depth):
-            return True  # the input brings its own: nothing to compute
+            # the input brings its own: nothing to compute, but it is checked once against its frame
+            return not self.opts.force and self.state.get(stage, {}).get(frame.name) == self._done_key(stage, frame)
         if stage == "detect" and self.detections is not None:
             return True  # detections come from a file
         if self.opts.force or self.state.get(stage, {}).get(frame.name) != self._done_key(stage, frame):
@@ -297,13 +298,14 @@ class Run:
     def _disparity(self, frame: Frame, pair) -> np.ndarray:
         """The frame's disparity: the input's own, else this run's cached one, else computed now."""
         h, w = pair[0].shape[:2]
-        if frame.disparity is not None:
-            d = disparity_io.read_disparity(frame.disparity)
-            disparity_io.check_shape(d, (h, w), frame.disparity)
-            return d
-        if frame.depth is not None:
-            d = disparity_io.read_depth_png(frame.depth, self.calib.fx, self.calib.baseline_m)
-            disparity_io.check_shape(d, (h, w), frame.depth)
+        if frame.disparity is not None or frame.depth is not None:
+            if frame.disparity is not None:
+                d, src = disparity_io.read_disparity(frame.disparity), frame.disparity
+            else:
+                d, src = disparity_io.read_depth_png(frame.depth, self.calib.fx, self.calib.baseline_m), frame.depth
+            disparity_io.check_shape(d, (h, w), src)
+            if self.pipeline.params("disparity") is not None:
+                self._mark_done("disparity", frame)
             return d
         cached = self._disparity_out(frame)
         params = self.pipeline.params("disparity")

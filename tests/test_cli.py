@@ -86,6 +86,22 @@ def test_disparity_of_wrong_shape_names_the_file(folder):
     assert fail.loc[0, "file"].endswith("disparity/f0.npy")
 
 
+def test_the_disparity_stage_checks_an_inputs_own_disparity_once(folder):
+    inp, coco, out = folder
+    np.save(inp / "disparity" / "f0.npy", np.zeros((5, 5), np.float32))
+    r = invoke("disparity", inp, "-o", out, "-q")
+    # nothing is computed for frames that bring their own, but a wrong one is no "already done"
+    assert r.exit_code == 1 and "2 frame(s) processed, 0 already done" in r.output
+    fail = pd.read_csv(out / "failures.csv")
+    assert list(fail["frame"]) == ["f0"] and fail.loc[0, "file"].endswith("disparity/f0.npy")
+    assert not (out / "disparity").exists()
+    r = invoke("disparity", inp, "-o", out, "-q")
+    assert "0 frame(s) processed, 2 already done" in r.output and r.exit_code == 1   # f0 is checked again
+    np.save(inp / "disparity" / "f0.npy", np.full((600, 640), 20.0, np.float32))
+    r = invoke("disparity", inp, "-o", out, "-q")
+    assert r.exit_code == 0 and "1 frame(s) processed, 2 already done" in r.output
+
+
 @pytest.mark.parametrize("breakage, expected", [
     ("no_calibration", "no calibration found"),
     ("ghost_image", "names image 'ghost'"),

@@ -126,6 +126,21 @@ def test_left_only_region_is_nan_after_lr_check():
     assert np.nanmedian(np.abs(bg - d_bg)) < 0.1 and np.isfinite(bg).mean() > 0.95
 
 
+def test_flat_regions_have_no_disparity():
+    # A constant frame matches at every disparity alike: SGBM alone reported 0 px (infinitely far)
+    flat = np.full((80, 160), 128, np.uint8)
+    assert np.isnan(compute_disparity(flat, flat.copy(), SMALL)).all()
+    # a clipped patch inside a textured plane: its interior is NaN, the texture keeps its 12.4 px
+    left, right, gt = plane_pair(120, 200, 12.4, seed=5)
+    left[40:80, 100:160] = 255
+    right[40:80, 100 - 12:160 - 12] = 255
+    disp = compute_disparity(left, right, SMALL)
+    assert np.isnan(disp[44:76, 104:156]).all()
+    inner = _interior(gt)
+    inner[36:84, 96:164] = False
+    assert np.nanmedian(np.abs(disp - gt)[inner]) < 0.05 and np.isfinite(disp[inner]).mean() > 0.9
+
+
 def test_bgr_input_and_full_width_search():
     left, right, gt = plane_pair(120, 200, 12.4, seed=5)
     bgr = compute_disparity(cv2.cvtColor(left, cv2.COLOR_GRAY2BGR), cv2.cvtColor(right, cv2.COLOR_GRAY2BGR), SMALL)

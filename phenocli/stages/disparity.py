@@ -255,6 +255,16 @@ def _sgbm_left(left: np.ndarray, right: np.ndarray, p: dict) -> np.ndarray:
     return disp
 
 
+def _flat_blocks(img: np.ndarray, block: int) -> np.ndarray:
+    """Boolean mask of pixels whose block x block window holds no horizontal intensity change at
+    all (in any channel): every disparity matches such a block equally well, so SGBM's pick there
+    (the smallest disparity, for a constant frame) says nothing about depth."""
+    img = img if img.ndim == 3 else img[:, :, None]
+    dx = np.abs(np.diff(img.astype(np.int16), axis=1)).max(axis=2).astype(np.uint8)
+    dx = np.pad(dx, ((0, 0), (0, 1)), mode="edge")
+    return cv2.dilate(dx, np.ones((block, block), np.uint8), borderType=cv2.BORDER_REPLICATE) == 0
+
+
 def _lr_consistent(disp_l: np.ndarray, disp_r: np.ndarray, max_diff: float) -> np.ndarray:
     """Boolean mask of left pixels whose disparity agrees with the right view's.
 
@@ -359,8 +369,9 @@ def compute_disparity(left: np.ndarray, right: np.ndarray, params: dict | None =
     (H x W x 3), rectified so that left pixel (x, y) matches right pixel (x - d, y).
     ``params`` overrides entries of DEFAULTS (ValueError listing every problem if
     invalid).  Returns float32 H x W disparities in pixels, NaN where no trustworthy
-    match exists: occluded or LR-inconsistent pixels, speckles, textureless areas SGBM
-    rejects, and pixels whose match would fall outside the right image.
+    match exists: occluded or LR-inconsistent pixels, speckles, textureless areas (SGBM's
+    rejections, and blocks of the left image with no horizontal change at all: a constant or
+    clipped region), and pixels whose match would fall outside the right image.
     """
     p = _merged(params)
     left = np.asarray(left)
@@ -381,6 +392,7 @@ def compute_disparity(left: np.ndarray, right: np.ndarray, params: dict | None =
     right = np.ascontiguousarray(right)
 
     disp = _sgbm_left(left, right, p)
+    disp[_flat_blocks(left, p["block_size"])] = np.nan
     if p["lr_check"]:
         # Right-view disparity: mirrored, the right image becomes a left image whose
         # matches lie at smaller x in the mirrored left image, so the same SGBM applies.
