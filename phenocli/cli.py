@@ -397,6 +397,8 @@ def evaluate(run_dir: Path = typer.Argument(..., help="A phenocli output folder 
         _fatal(exc)
     for m in metrics.itertuples(index=False):
         typer.echo(f"{m.metric:<24} {m.value:>10.4g} {m.unit}")
+    for note in metrics.attrs.get("notes", []):
+        typer.echo(f"note: {note}")
     typer.echo(f"wrote {(out or run_dir / 'evaluation')}/metrics.csv and charts")
 
 

@@ -51,6 +51,10 @@ def check_truth_coco(path: Path) -> dict:
             raise PhenoError(path, f"annotations[{i}] is on image_id {a.get('image_id')!r}, which images does not list")
         if "id" not in a:
             raise PhenoError(path, f"annotations[{i}] has no id")
+        d = a.get("diameter_mm")
+        if d is not None and not (isinstance(d, (int, float)) and not isinstance(d, bool) and math.isfinite(d) and d > 0):
+            raise PhenoError(path, f"annotations[{i}] has diameter_mm {d!r}: give a width in mm > 0, or null "
+                                   "for a stalk not measured")
     return data
 
 
@@ -107,7 +111,8 @@ def match_by_box(pred: pd.DataFrame, truth: pd.DataFrame, min_iou: float = 0.5) 
 
 
 def width_errors(stalks: pd.DataFrame, truth: pd.DataFrame, min_iou: float = 0.5) -> pd.DataFrame:
-    """Per stalk box matched to a true box: frame, status, width_mm, true_mm, error_mm (measured − true), mm.
+    """Per stalk box matched to a true box: frame, status, width_mm, true_mm, error_mm (measured − true), mm;
+    true_mm and error_mm are NaN for a true box without ``diameter_mm`` (a stalk not measured by hand).
 
     Boxes with a width (status ok) are matched first, so a box left unmeasured on the same stalk (a
     duplicate, a shared axis) cannot take the true box from the measured one; the rest are then
@@ -120,9 +125,11 @@ def width_errors(stalks: pd.DataFrame, truth: pd.DataFrame, min_iou: float = 0.5
     rows = []
     for pr in pairs.itertuples(index=False):
         s, t = stalks.loc[pr.pred_index], truth.loc[pr.truth_index]
+        true_mm = t.get("diameter_mm")      # labels without calipers' widths: NaN, no error
+        true_mm = math.nan if true_mm is None or pd.isna(true_mm) else float(true_mm)
         rows.append({"frame": s["frame"], "stalk_id": t.get("stalk_id"), "status": s["status"],
-                     "width_mm": s["width_mm"], "true_mm": t["diameter_mm"],
-                     "error_mm": s["width_mm"] - t["diameter_mm"], "width_mm_paper": s["width_mm_paper"],
+                     "width_mm": s["width_mm"], "true_mm": true_mm,
+                     "error_mm": s["width_mm"] - true_mm, "width_mm_paper": s["width_mm_paper"],
                      "x_m": s["x_m"]})
     return pd.DataFrame(rows, columns=["frame", "stalk_id", "status", "width_mm", "true_mm", "error_mm",
                                        "width_mm_paper", "x_m"])
@@ -222,8 +229,11 @@ def r_squared(measured, truth) -> float:
 def evaluate_run(run_dir: Path, truth_coco: Path, row_csv: Path | None, out: Path) -> pd.DataFrame:
     """Compare a run's outputs with the truth and write OUT/metrics.csv, the per-item tables and PNG charts.
 
-    Returns the metrics in long format (metric, value, unit). Detections come from the run's
+    Returns the metrics in long format (metric, value, unit), with ``attrs["notes"]`` naming figures
+    left out for want of truth (no ``diameter_mm``, no plots.csv). Detections come from the run's
     detections.json when it has one (learned boxes and masks), else from its stalks.csv boxes.
+    Only frames both the run and the truth list are scored (``det_n_frames``); truth naming none of
+    the run's frames, or an ``out`` that would overwrite an input, is a PhenoError.
     """
     import cv2
 
@@ -239,12 +249,17 @@ def evaluate_run(run_dir: Path, truth_coco: Path, row_csv: Path | None, out: Pat
     stalks_path = run_dir / "stalks.csv"
     if not (run_dir / "detections.json").exists() and not stalks_path.exists():
         raise PhenoError(run_dir, "not a phenocli run folder: no detections.json or stalks.csv")
-    # every input checked before anything is written
+    # every input checked, and every figure made, before anything in OUT is removed or written
     data = check_truth_coco(truth_coco)
     truth_row = read_truth_row(row_csv) if row_csv is not None else None
     check_out_folder(out)
-    for name in OUTPUTS:   # figures of an earlier evaluation in this folder must not pass for this one's
-        (out / name).unlink(missing_ok=True)
+    inputs = [Path(truth_coco)] + ([Path(row_csv)] if row_csv is not None else []) + [
+        run_dir / n for n in ("stalks.csv", "detections.json", "plots.csv", "frames.csv", "run.json")]
+    written = {(out / name).resolve() for name in OUTPUTS}
+    clash = next((p for p in inputs if p.resolve() in written), None)
+    if clash is not None:
+        raise PhenoError(out, f"--out would overwrite {clash}, which the evaluation reads: give another folder "
+                              "(the default is RUN/evaluation)")
     truth = load_coco_detections(truth_coco)
     sizes = {frame_name_of(im["file_name"]): (im["height"], im["width"]) for im in data["images"]}
     if (run_dir / "detections.json").exists():
@@ -258,24 +273,37 @@ def evaluate_run(run_dir: Path, truth_coco: Path, row_csv: Path | None, out: Pat
             pred.setdefault(r.frame, []).append(Detection(r.det_id, r.x1, r.y1, r.x2, r.y2, r.score))
     # score only the frames this run processed (a run over part of a labelled set is common)
     truth = {k: v for k, v in truth.items() if k in pred}
+    if pred and not truth:
+        raise PhenoError(Path(truth_coco), f"names none of the run's {len(pred)} frame(s) (the run has "
+                                           f"{sorted(pred)[0]!r}, the truth {sorted(sizes)[0] if sizes else 'no image'!r}): "
+                                           "is it the truth of another folder?")
     rows = [(k, v, "") for k, v in detection_figures(pred, truth, sizes).items()]
+    rows.append(("det_n_frames", len(truth), ""))
+    files: dict[str, object] = {}     # name in OUT -> DataFrame (CSV) or PNG image
+    notes = []
     if stalks_path.exists():
         tb = truth_boxes(truth_coco)
-        errs = width_errors(pd.read_csv(stalks_path, dtype={"frame": str}), tb[tb["frame"].isin(list(pred))])
+        tb = tb[tb["frame"].isin(list(pred))]
+        errs = width_errors(pd.read_csv(stalks_path, dtype={"frame": str}), tb)
         ok = errs[errs["status"] == "ok"]
         summ = width_summary(ok)
         rows += [("width_mae", summ["mae_mm"], "mm"), ("width_rmse", summ["rmse_mm"], "mm"),
                  ("width_bias", summ["bias_mm"], "mm"), ("width_n_measured", summ["n_measured"], ""),
                  ("width_n_matched", len(errs), "")]
-        atomic_write_csv(errs, out / "width_errors.csv")
-        for name, img in (("width_scatter.png", scatter_vs_truth(ok["true_mm"], ok["width_mm"], "stalk width", "mm")),
-                          ("width_errors.png", histogram(ok["error_mm"], "width error (measured - true)", "mm"))):
-            atomic_write_bytes(out / name, cv2.imencode(".png", img)[1].tobytes())
+        files["width_errors.csv"] = errs
+        if "diameter_mm" in tb.columns and tb["diameter_mm"].notna().any():
+            scored = ok[ok["true_mm"].notna()]
+            files["width_scatter.png"] = scatter_vs_truth(scored["true_mm"], scored["width_mm"], "stalk width", "mm")
+            files["width_errors.png"] = histogram(scored["error_mm"], "width error (measured - true)", "mm")
+        elif len(tb):
+            notes.append("no width figures: the truth's annotations on these frames have no diameter_mm")
+    if truth_row is not None and not (run_dir / "plots.csv").exists():
+        notes.append("no count figures: the run has no plots.csv (run count or width with frames.csv)")
     if truth_row is not None and (run_dir / "plots.csv").exists():
         frames_csv = run_dir / "frames.csv"
         frames = pd.read_csv(frames_csv, dtype={"frame": str}) if frames_csv.exists() else None
         ce = count_errors(pd.read_csv(run_dir / "plots.csv", dtype={"plot_id": str}), truth_row, frames)
-        atomic_write_csv(ce, out / "plots.csv")
+        files["plots.csv"] = ce
         seen = ce[ce["true_stalks"].notna()]   # plots no frame saw have nothing to compare
         seen = seen.assign(true_stalks=seen["true_stalks"].astype(int))
         tot_m, tot_t, length = int(seen["stalks"].sum()), int(seen["true_stalks"].sum()), float(seen["length_m"].sum())
@@ -285,18 +313,27 @@ def evaluate_run(run_dir: Path, truth_coco: Path, row_csv: Path | None, out: Pat
                  ("plot_count_mae", float((seen["stalks"] - seen["true_stalks"]).abs().mean()) if len(seen) else math.nan,
                   "stalks"),
                  ("plot_count_r2", r_squared(seen["stalks"], seen["true_stalks"]) if len(seen) else math.nan, "")]
-        img = paired_bars(list(seen["plot_id"]), seen["stalks"], seen["true_stalks"], "stalks per plot (filled: measured)",
-                          "stalks")
-        atomic_write_bytes(out / "counts_per_plot.png", cv2.imencode(".png", img)[1].tobytes())
+        files["counts_per_plot.png"] = paired_bars(list(seen["plot_id"]), seen["stalks"], seen["true_stalks"],
+                                                   "stalks per plot (filled: measured)", "stalks")
     metrics = pd.DataFrame(rows, columns=["metric", "value", "unit"])
-    atomic_write_csv(metrics, out / "metrics.csv")
     run_json = run_dir / "run.json"
-    atomic_write_json({
+    record = {
         "phenocli_version": __version__, "run_dir": str(run_dir),
         "run_json_sha256": sha256_file(run_json) if run_json.exists() else None,
         "truth": str(truth_coco), "truth_sha256": sha256_file(Path(truth_coco)),
         "row": str(row_csv) if row_csv is not None else None,
         "row_sha256": sha256_file(Path(row_csv)) if row_csv is not None else None,
         "match_iou": 0.5, "det_score_threshold": 0.5,   # detection_figures and width_errors as called above
-    }, out / "evaluation.json")
+        "frames_scored": len(truth), "notes": notes,
+    }
+    for name in OUTPUTS:   # figures of an earlier evaluation in this folder must not pass for this one's
+        (out / name).unlink(missing_ok=True)
+    for name, item in files.items():
+        if isinstance(item, pd.DataFrame):
+            atomic_write_csv(item, out / name)
+        else:
+            atomic_write_bytes(out / name, cv2.imencode(".png", item)[1].tobytes())
+    atomic_write_csv(metrics, out / "metrics.csv")
+    atomic_write_json(record, out / "evaluation.json")
+    metrics.attrs["notes"] = notes
     return metrics

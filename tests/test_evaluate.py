@@ -167,3 +167,70 @@ def test_a_second_evaluation_leaves_no_figure_of_the_first_and_records_its_input
     prov = json.loads((tmp_path / "eval" / "evaluation.json").read_text())
     assert prov["truth_sha256"] == sha256_file(coco) and prov["row"] is None
     assert prov["run_json_sha256"] == sha256_file(tmp_path / "out" / "run.json")
+
+
+@pytest.fixture
+def measured(tmp_path):
+    """A width run (widths and counts) over the constructed three-frame folder (one 20 mm stalk a frame):
+    (run, truth, row)."""
+    from typer.testing import CliRunner
+
+    from constructed import write_input_folder
+    from phenocli.cli import app
+    coco = write_input_folder(tmp_path / "in")
+    r = CliRunner().invoke(app, ["width", str(tmp_path / "in"), "-d", str(coco), "-o", str(tmp_path / "out"), "-q"])
+    assert r.exit_code == 0, r.output
+    row = tmp_path / "row.csv"
+    row.write_text("position_m\n0.0\n")
+    return tmp_path / "out", coco, row
+
+
+def test_evaluate_refuses_an_out_that_would_overwrite_what_it_reads(measured):
+    from typer.testing import CliRunner
+
+    from phenocli.cli import app
+    run, coco, row = measured
+    before = (run / "plots.csv").read_bytes()
+    # the run's own plots.csv has the name of the evaluation's per-plot table
+    r = CliRunner().invoke(app, ["evaluate", str(run), "--truth", str(coco), "--row", str(row), "--out", str(run)])
+    assert r.exit_code == 2 and "would overwrite" in r.output and str(run / "plots.csv") in r.output
+    assert (run / "plots.csv").read_bytes() == before and not (run / "metrics.csv").exists()
+
+
+def test_truth_of_other_frames_is_an_error_not_a_perfect_score(measured, tmp_path):
+    from phenocli.errors import PhenoError
+    run, coco, _ = measured
+    data = json.loads(coco.read_text())
+    for im in data["images"]:
+        im["file_name"] = im["file_name"].replace("f", "other_f")
+    other = tmp_path / "other.json"
+    other.write_text(json.dumps(data))
+    evaluate_run(run, coco, None, tmp_path / "eval")
+    with pytest.raises(PhenoError, match="names none of the run's 3 frame"):
+        evaluate_run(run, other, None, tmp_path / "eval")
+    assert (tmp_path / "eval" / "metrics.csv").exists()      # the earlier evaluation is untouched
+
+
+def test_labels_without_calipers_widths_give_detection_figures_and_no_width_error(measured, tmp_path):
+    run, coco, _ = measured
+    data = json.loads(coco.read_text())
+    for a in data["annotations"]:
+        a.pop("diameter_mm", None)
+    bare = tmp_path / "bare.json"
+    bare.write_text(json.dumps(data))
+    m = evaluate_run(run, bare, None, tmp_path / "eval")
+    got = dict(zip(m["metric"], m["value"]))
+    assert got["det_f1"] == 1.0 and got["det_n_frames"] == 3 and got["width_n_measured"] == 0
+    assert math.isnan(got["width_mae"]) and "no diameter_mm" in m.attrs["notes"][0]
+    assert not (tmp_path / "eval" / "width_scatter.png").exists()
+    # calipers on one stalk of three: the error is over that one
+    data["annotations"][0]["diameter_mm"] = 25.0
+    bare.write_text(json.dumps(data))
+    m = evaluate_run(run, bare, None, tmp_path / "eval")
+    got = dict(zip(m["metric"], m["value"]))
+    assert got["width_n_measured"] == 1 and got["width_bias"] == pytest.approx(-5.0, abs=1.0)
+    data["annotations"][0]["diameter_mm"] = "20"
+    bare.write_text(json.dumps(data))
+    from phenocli.errors import PhenoError
+    with pytest.raises(PhenoError, match=r"annotations\[0\] has diameter_mm '20'"):
+        evaluate_run(run, bare, None, tmp_path / "eval")
