@@ -126,9 +126,13 @@ def image_size(calib: StereoCalibration, frames: list[Frame]) -> tuple[int, int]
 def load_pair(frame: Frame, calib: StereoCalibration) -> tuple[np.ndarray, np.ndarray]:
     """The frame's rectified left and right images (BGR uint8)."""
     raw_l, raw_r = _read_raw(frame.left), _read_raw(frame.right)
-    # one gain for both views of a 16-bit pair: stereo matching compares their intensities
-    bits = _bit_depth(raw_l, raw_r) if raw_l.dtype == raw_r.dtype == np.uint16 else 8
-    left, right = _to_bgr8(raw_l, bits), _to_bgr8(raw_r, bits)
+    if raw_l.dtype == raw_r.dtype == np.uint16:
+        # one gain for both views of a 16-bit pair: stereo matching compares their intensities
+        bits = _bit_depth(raw_l, raw_r)
+        left, right = _to_bgr8(raw_l, bits), _to_bgr8(raw_r, bits)
+    else:   # 8-bit, or one view 16-bit (converted separately): each by its own bit depth
+        left = _to_bgr8(raw_l, _bit_depth(raw_l) if raw_l.dtype == np.uint16 else 8)
+        right = _to_bgr8(raw_r, _bit_depth(raw_r) if raw_r.dtype == np.uint16 else 8)
     if left.shape != right.shape:
         raise FrameError(frame.right, f"is {right.shape[1]}×{right.shape[0]} but the left image is {left.shape[1]}×{left.shape[0]}")
     if calib.image_size is not None and tuple(calib.image_size) != (left.shape[1], left.shape[0]):

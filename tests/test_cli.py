@@ -299,6 +299,13 @@ def test_sixteen_bit_and_grey_images_are_read_by_their_bit_depth(folder):
     img = read_image(inp / "left" / "f0.png")
     assert img.dtype == np.uint8 and np.array_equal(img, left)
     assert read_image(inp / "right" / "f0.png").shape == left.shape
+    # a pair of one 16-bit and one 8-bit view: each by its own depth (the 16-bit one was cut to its low byte)
+    from phenocli.calibration import load_calibration
+    from phenocli.inputs import discover
+    from phenocli.runner import load_pair
+    frame = next(f for f in discover(inp).frames if f.name == "f0")
+    gl, _ = load_pair(frame, load_calibration(inp / "calibration"))
+    assert np.array_equal(gl, left)
     assert invoke("width", inp, "-d", coco, "-o", out, "-q").exit_code == 0
 
 
