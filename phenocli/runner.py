@@ -374,6 +374,8 @@ class Run:
             img = draw_overlay(pair[0], dets, [d.mask(h, w) for d in dets], table)
             ok, png = cv2.imencode(".png", img)
             atomic_write_bytes(self.out / "overlays" / f"{frame.name}.png", png.tobytes())
+        else:   # one drawn under earlier settings would show other widths than stalks.csv now has
+            (self.out / "overlays" / f"{frame.name}.png").unlink(missing_ok=True)
         self._mark_done("width", frame)
         return table
 
@@ -411,6 +413,7 @@ class Run:
         # the failing stage and those after it must run again; earlier outputs stay good
         for s in PER_FRAME[PER_FRAME.index(stage):]:
             self.state.get(s, {}).pop(frame.name, None)
+        (self.out / "overlays" / f"{frame.name}.png").unlink(missing_ok=True)   # drawn by an earlier run
         tqdm.write(f"{path}: {problem}" if path else problem)
 
     # ---- aggregate ---------------------------------------------------------------------------------
@@ -479,6 +482,10 @@ class Run:
                 (self.out / f"{name}.csv").unlink(missing_ok=True)
         if self.pipeline.params("width") is None:
             (self.out / "stalks.csv").unlink(missing_ok=True)
+        names = {f.name for f in frames} if self.pipeline.params("width") is not None else set()
+        for png in (self.out / "overlays").glob("*.png"):   # frames gone from the input, or no widths now
+            if png.stem not in names:
+                png.unlink(missing_ok=True)
         if self.pipeline.params("detect") is None and self.pipeline.params("segment") is None:
             (self.out / "detections.json").unlink(missing_ok=True)
         fail = pd.DataFrame(self.result.failures + [

@@ -86,6 +86,19 @@ def test_disparity_of_wrong_shape_names_the_file(folder):
     assert fail.loc[0, "file"].endswith("disparity/f0.npy")
 
 
+def test_no_overlay_is_left_showing_other_widths_than_the_reports(folder):
+    inp, coco, out = folder
+    assert invoke("width", inp, "-d", coco, "-o", out, "--overlays", "-q").exit_code == 0
+    assert sorted(p.name for p in (out / "overlays").iterdir()) == ["f0.png", "f1.png", "f2.png"]
+    # new settings without --overlays: the old drawings are of the 30.48 cm widths
+    assert invoke("width", inp, "-d", coco, "-o", out, "-q", "--height-cm", "20").exit_code == 0
+    assert not list((out / "overlays").glob("*.png"))
+    assert invoke("width", inp, "-d", coco, "-o", out, "--overlays", "-q").exit_code == 0
+    (inp / "right" / "f2.png").unlink()       # a frame gone from the run takes its drawing with it
+    assert invoke("width", inp, "-d", coco, "-o", out, "--overlays", "-q").exit_code == 1
+    assert sorted(p.name for p in (out / "overlays").iterdir()) == ["f0.png", "f1.png"]
+
+
 def test_the_disparity_stage_checks_an_inputs_own_disparity_once(folder):
     inp, coco, out = folder
     np.save(inp / "disparity" / "f0.npy", np.zeros((5, 5), np.float32))
