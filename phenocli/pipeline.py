@@ -76,9 +76,11 @@ class Pipeline:
         """A hash of this stage's parameters and of the stages whose outputs it reads (STAGE_INPUTS),
         with ``extra`` (the hashes of the files it reads: weights, calibration): outputs made under
         another key are stale. A change to a stage it does not read (disparity settings, for the
-        detector) keeps its outputs.
+        detector) keeps its outputs. Another phenocli version makes another key: run.json names one
+        version for every output in the folder.
         """
-        h = hashlib.sha256(extra.encode())
+        from . import __version__
+        h = hashlib.sha256(f"phenocli {__version__}|{extra}".encode())
         h.update(json.dumps([stage, self.params(stage)], sort_keys=True, default=str).encode())
         for dep in STAGE_INPUTS.get(stage, ()):
             if self.params(dep) is not None:

@@ -86,6 +86,15 @@ def test_disparity_of_wrong_shape_names_the_file(folder):
     assert fail.loc[0, "file"].endswith("disparity/f0.npy")
 
 
+def test_outputs_of_another_phenocli_version_are_redone(folder, monkeypatch):
+    import phenocli
+    inp, coco, out = folder
+    assert "3 frame(s) processed" in invoke("width", inp, "-d", coco, "-o", out, "-q").output
+    monkeypatch.setattr(phenocli, "__version__", "99.0.0")     # an upgrade: run.json will name it
+    assert "3 frame(s) processed" in invoke("width", inp, "-d", coco, "-o", out, "-q").output
+    assert "0 frame(s) processed, 3 already done" in invoke("width", inp, "-d", coco, "-o", out, "-q").output
+
+
 def test_no_overlay_is_left_showing_other_widths_than_the_reports(folder):
     inp, coco, out = folder
     assert invoke("width", inp, "-d", coco, "-o", out, "--overlays", "-q").exit_code == 0

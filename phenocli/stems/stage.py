@@ -209,7 +209,7 @@ def run_stems(input: Path, out: Path, methods: list[str], *, truth: Path | None 
     for k, p in paths.items():
         setattr(models, k, _load(p))
     dem_params = dem_params or DemParams()
-    key = json.dumps({"methods": methods, "weights": {k: sha256_file(p) for k, p in paths.items()},
+    key = json.dumps({"phenocli": __version__, "methods": methods, "weights": {k: sha256_file(p) for k, p in paths.items()},
                       "dem": vars(dem_params), "score_threshold": score_threshold}, sort_keys=True, default=str)
     state_path = out / ".phenocli" / "stems_state.json"
     state = json.loads(state_path.read_text()) if state_path.is_file() and not force else {}
