@@ -35,11 +35,31 @@ def atomic_write_bytes(path: str | Path, data: bytes) -> None:
 
 
 def check_out_folder(out: str | Path) -> None:
-    """PhenoError naming ``out`` unless it is, or can become, a folder: an existing file, or a file
-    where one of its parent folders should be, is found before any work rather than after it."""
+    """PhenoError naming ``out`` unless it is, or can become, a folder this process can write: an
+    existing file, a file where one of its parent folders should be, or a folder that cannot be
+    made or written is found before any work rather than after it."""
     out = Path(out)
     if out.exists() and not out.is_dir():
         raise PhenoError(out, "--out exists and is not a folder")
     blocked = next((p for p in out.resolve().parents if p.exists() and not p.is_dir()), None)
     if blocked is not None:
         raise PhenoError(out, f"cannot create --out: {blocked} is a file, not a folder")
+    # a folder that cannot be made or written (permissions, a read-only or special file system) is
+    # found now too: the folders made for the test are removed again, so a failed check leaves nothing
+    missing, p = [], out.resolve()
+    while not p.exists():
+        missing.append(p)
+        p = p.parent
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        fd, probe = tempfile.mkstemp(dir=out, prefix=".phenocli-probe.", suffix=".tmp")
+        os.close(fd)
+        os.unlink(probe)
+    except OSError as exc:
+        raise PhenoError(out, f"cannot create or write --out: {exc.strerror or exc}") from None
+    finally:
+        for d in missing:   # deepest first
+            try:
+                d.rmdir()
+            except OSError:
+                break

@@ -1,6 +1,7 @@
 """The command line end to end on a constructed input folder: reports, reruns, bad input."""
 
 import json
+from pathlib import Path
 
 import cv2
 import numpy as np
@@ -420,6 +421,17 @@ def test_out_may_not_be_the_input_folder_or_under_a_file(folder, tmp_path):
     (tmp_path / "afile").write_text("x")
     r = invoke("width", inp, "-d", coco, "-o", tmp_path / "afile" / "sub", "-q")
     assert r.exit_code == 2 and "is a file, not a folder" in r.output and "Traceback" not in r.output
+
+
+@pytest.mark.skipif(not Path("/proc/self").is_dir(), reason="needs Linux's /proc, where no folder can be made")
+def test_an_out_that_cannot_be_made_is_found_before_any_work(folder, tmp_path):
+    from phenocli.atomic import check_out_folder
+    inp, coco, out = folder
+    r = invoke("width", inp, "-d", coco, "-o", "/proc/phenocli-test/out", "-q")
+    assert r.exit_code == 2 and "/proc/phenocli-test/out: cannot create or write --out" in r.output
+    assert "unexpected error" not in r.output
+    check_out_folder(tmp_path / "new" / "deeper")        # writable: fine, and the test leaves no folder
+    assert not (tmp_path / "new").exists()
 
 
 def test_one_gain_for_both_views_of_a_sixteen_bit_pair(folder):
