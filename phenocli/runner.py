@@ -167,6 +167,10 @@ class Run:
                                  "(COCO JSON or CSV of boxes), put detections.json in the input folder, "
                                  "or add the detect stage")
             opts.detections = default
+        if opts.detections is not None and Path(opts.detections).resolve() == (self.out / "detections.json").resolve():
+            raise PhenoError(Path(opts.detections), "is the file this run writes (OUT/detections.json), so the run "
+                             "would replace what it reads: give another --out, or run width or count into this "
+                             "one without --detections (they reuse the boxes phenocli detect wrote there)")
         if opts.detections is not None:
             # frames skipped for a missing twin may be named too: they are already in failures.csv
             names = {f.name for f in self.disc.frames} | {s.name for s in self.disc.skipped}

@@ -96,6 +96,16 @@ def test_outputs_of_another_phenocli_version_are_redone(folder, monkeypatch):
     assert "0 frame(s) processed, 3 already done" in invoke("width", inp, "-d", coco, "-o", out, "-q").output
 
 
+def test_detections_that_the_run_would_replace_are_refused(folder):
+    inp, coco, out = folder
+    out.mkdir()
+    (out / "detections.json").write_bytes(coco.read_bytes())
+    for cmd in ("width", "segment"):
+        r = invoke(cmd, inp, "-d", out / "detections.json", "-o", out, "-q")
+        assert r.exit_code == 2 and "is the file this run writes" in r.output, r.output
+    assert (out / "detections.json").read_bytes() == coco.read_bytes()
+
+
 def test_no_overlay_is_left_showing_other_widths_than_the_reports(folder):
     inp, coco, out = folder
     assert invoke("width", inp, "-d", coco, "-o", out, "--overlays", "-q").exit_code == 0
