@@ -3,11 +3,11 @@
     .venv/bin/python benchmarks/detector_tuning.py --detector build/weights/detector_lean.pt \\
         --scenes build/synth_eval/seed_2003 build/synth_eval/seed_2004 [--write weights/detector.pt]
 
-The detector runs once per frame (and once on its mirror: the detect stage's default ``mirror``)
-with band NMS switched off and a low score floor; every combination of score threshold, band
+The detector runs once per frame (and, unless ``--no-mirror``, once more on its mirror, as the
+detect stage does with ``mirror: true``; its default is false) with band NMS switched off and a low score floor; every combination of score threshold, band
 fraction and band IoU threshold is then applied to those raw boxes as the detect stage would
 (band NMS per pass, the two passes fused, the score threshold, band NMS) and scored (P/R/F1 at
-IoU 0.5 against the true boxes). ``--no-mirror`` tunes for a single pass; ``--proposals N`` scores
+IoU 0.5 against the true boxes). ``--no-mirror`` tunes for the single pass the detect stage runs by default; ``--proposals N`` scores
 N region proposals per image, as the detect stage's ``proposals`` setting does; ``--image-size N``
 runs the detector at shorter side N px inside the model instead of its file's ``min_size`` (the
 longer-side cap set as ``phenocli train --image-size`` sets it), and ``--write`` then stores that size. Only band settings that

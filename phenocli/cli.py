@@ -38,11 +38,11 @@ def main(version: bool = typer.Option(False, "--version", callback=_version, is_
 InputArg = typer.Argument(..., help="Folder of stereo frames (left/ + right/, or NAME_left/NAME_right), a ROS bag "
                           "(.bag, .mcap, .db3, ROS 2 bag folder) or a folder of bags.")
 OutOpt = typer.Option(..., "--out", "-o", help="Output folder (created; reruns skip finished frames).")
-CalibOpt = typer.Option(None, "--calib", help="Calibration folder or file [default: INPUT/calibration/].")
+CalibOpt = typer.Option(None, "--calib", help="Calibration folder or file (default: INPUT/calibration/).")
 DetOpt = typer.Option(None, "--detections", "-d", help="Stalk detections (COCO JSON with boxes/masks, or CSV of "
                       "boxes) instead of the learned detector.")
-DetectorOpt = typer.Option(None, "--detector", help="Detector weights file [default: weights/detector.pt].")
-SegmenterOpt = typer.Option(None, "--segmenter", help="Segmenter weights file [default: weights/segmenter.pt].")
+DetectorOpt = typer.Option(None, "--detector", help="Detector weights file (default: weights/detector.pt).")
+SegmenterOpt = typer.Option(None, "--segmenter", help="Segmenter weights file (default: weights/segmenter.pt).")
 Rotate90Opt = typer.Option(False, "--rotate90", help="Detect on images turned 90° clockwise (the paper's option).")
 ConfigOpt = typer.Option(None, "--config", "-c", help="Pipeline file to use instead of the shipped one.")
 SetOpt = typer.Option(None, "--set", help="Override a parameter: STAGE.PARAM=VALUE (repeatable).")
@@ -50,8 +50,8 @@ ForceOpt = typer.Option(False, "--force", help="Redo frames whose outputs alread
 DryOpt = typer.Option(False, "--dry-run", help="List what would be processed and what is skipped, then stop.")
 OverlayOpt = typer.Option(False, "--overlays", help="Write OUT/overlays/NAME.png showing boxes, masks and widths.")
 QuietOpt = typer.Option(False, "--quiet", "-q", help="No progress bar.")
-LeftOpt = typer.Option(None, "--left", help="Bags: left image topic [found from the topic names].")
-RightOpt = typer.Option(None, "--right", help="Bags: right image topic [found from the topic names].")
+LeftOpt = typer.Option(None, "--left", help="Bags: left image topic (default: found from the topic names).")
+RightOpt = typer.Option(None, "--right", help="Bags: right image topic (default: found from the topic names).")
 StartOpt = typer.Option(None, "--start", help="Bags: skip the first SECONDS of the recording.")
 EndOpt = typer.Option(None, "--end", help="Bags: stop SECONDS after the recording's start.")
 EveryOpt = typer.Option(1, "--every", help="Bags: keep every Nth stereo pair.")
@@ -59,7 +59,7 @@ TravelOpt = typer.Option(0.0, "--min-travel-m", help="Bags: keep a pair only onc
 ToleranceOpt = typer.Option(0.01, "--tolerance", help="Bags: left and right header stamps this close (s) are one pair.")
 PositionOpt = typer.Option("auto", "--position", help="Bags: position along the row from auto, navsat, odometry, tf "
                            "or none.")
-BaseFrameOpt = typer.Option(None, "--base-frame", help="Bags, tf: the robot's frame [base_link].")
+BaseFrameOpt = typer.Option(None, "--base-frame", help="Bags, tf: the robot's frame (default: base_link).")
 
 
 def _bag_options(calib, left, right, start, end, every, min_travel_m, quiet, **more):
@@ -148,7 +148,7 @@ def _run_folder(pipeline, input: Path, out: Path, calib, detections, force, dry_
 
 
 @app.command()
-def run(pipeline: str = typer.Argument(..., help="Pipeline file, or a shipped pipeline's name (width, count)."),
+def run(pipeline: str = typer.Argument(..., help="Pipeline file, or a shipped pipeline's name (width, count, detect, segment, disparity)."),
         input: Path = InputArg, out: Path = OutOpt, calib: Optional[Path] = CalibOpt,
         detections: Optional[Path] = DetOpt, set: Optional[list[str]] = SetOpt, force: bool = ForceOpt,
         dry_run: bool = DryOpt, overlays: bool = OverlayOpt, quiet: bool = QuietOpt,
@@ -163,7 +163,7 @@ def run(pipeline: str = typer.Argument(..., help="Pipeline file, or a shipped pi
 @app.command()
 def width(input: Path = InputArg, out: Path = OutOpt, detections: Optional[Path] = DetOpt,
           calib: Optional[Path] = CalibOpt,
-          height_cm: Optional[float] = typer.Option(None, "--height-cm", help="Measure this far above the ground [30.48]."),
+          height_cm: Optional[float] = typer.Option(None, "--height-cm", help="Measure this far above the ground (default: 30.48)."),
           method: Optional[str] = typer.Option(None, "--method", help="tangent (viewing rays) or paper (px·Z/f)."),
           detector: Optional[Path] = DetectorOpt, segmenter: Optional[Path] = SegmenterOpt,
           rotate90: bool = Rotate90Opt, config: Optional[Path] = ConfigOpt, set: Optional[list[str]] = SetOpt, force: bool = ForceOpt,
@@ -184,7 +184,7 @@ def width(input: Path = InputArg, out: Path = OutOpt, detections: Optional[Path]
 @app.command()
 def count(input: Path = InputArg, out: Path = OutOpt, detections: Optional[Path] = DetOpt,
           calib: Optional[Path] = CalibOpt,
-          merge_tol_m: Optional[float] = typer.Option(None, "--merge-tol-m", help="Views of one stalk agree this closely along the row [0.03]."),
+          merge_tol_m: Optional[float] = typer.Option(None, "--merge-tol-m", help="Views of one stalk agree this closely along the row (default: 0.03)."),
           detector: Optional[Path] = DetectorOpt, segmenter: Optional[Path] = SegmenterOpt,
           rotate90: bool = Rotate90Opt, config: Optional[Path] = ConfigOpt, set: Optional[list[str]] = SetOpt, force: bool = ForceOpt,
           dry_run: bool = DryOpt, overlays: bool = OverlayOpt, quiet: bool = QuietOpt,
@@ -294,7 +294,7 @@ def extract(bag: Path = typer.Argument(..., help="A ROS bag: .bag, .bag.active, 
                                             "(seconds) are one pair."),
             position: str = typer.Option("auto", "--position", help="Position along the row from: auto, navsat, "
                                          "odometry, tf or none."),
-            base_frame: Optional[str] = typer.Option(None, "--base-frame", help="tf: the robot's frame [base_link]."),
+            base_frame: Optional[str] = typer.Option(None, "--base-frame", help="tf: the robot's frame (default: base_link)."),
             quiet: bool = QuietOpt):
     """Write a bag's stereo pairs, calibration and positions as a frame folder any stage reads."""
     from .bags.extract import extract as run_extract
@@ -324,11 +324,11 @@ def stems(input: Path = typer.Argument(..., help="Folder of colour images (or it
                                      "comma-separated (the first one's masks go to OUT/masks/)."),
           truth: Optional[Path] = typer.Option(None, "--truth", help="Folder of binary stem masks NAME.png: "
                                                "writes OUT/metrics.csv (pixel P/R/F1)."),
-          overlays: bool = OverlayOpt,
+          overlays: bool = typer.Option(False, "--overlays", help="Write OUT/overlays/NAME.png with the stems painted red."),
           maskrcnn: Optional[Path] = typer.Option(None, "--maskrcnn", help="Stem Mask R-CNN weights "
-                                                  "[weights/stems_maskrcnn.pt]."),
+                                                  "(default: weights/stems_maskrcnn.pt)."),
           cascade: Optional[Path] = typer.Option(None, "--cascade", help="Cascade Mask R-CNN weights "
-                                                 "[weights/stems_cascade.pt]."),
+                                                 "(default: weights/stems_cascade.pt)."),
           min_score: float = typer.Option(0.5, "--min-score", help="Mask R-CNN instances scoring below this are dropped."),
           dem_param: Optional[list[str]] = typer.Option(None, "--dem-param", help="A duality-edge parameter, "
                                                         "KEY=VALUE (repeatable), e.g. t_y=35 or segmentation=otsu."),
@@ -388,7 +388,7 @@ def synth(out: Path = typer.Argument(..., help="Folder to write the scene into."
 def evaluate(run_dir: Path = typer.Argument(..., help="A phenocli output folder (stalks.csv, detections.json, plots.csv)."),
              truth: Path = typer.Option(..., "--truth", help="Ground truth COCO (boxes, masks, diameter_mm per annotation)."),
              row: Optional[Path] = typer.Option(None, "--row", help="The row's true stalks (row.csv: position_m) for counts."),
-             out: Optional[Path] = typer.Option(None, "--out", "-o", help="Where to write figures [RUN_DIR/evaluation]."),):
+             out: Optional[Path] = typer.Option(None, "--out", "-o", help="Where to write figures (default: RUN_DIR/evaluation)."),):
     """Compare a run with ground truth: detection P/R/F1/AP50, mask IoU, width MAE/RMSE/bias, counts per plot and R²."""
     from .evaluate import evaluate_run
     try:
@@ -419,7 +419,7 @@ def train(ctx: typer.Context,
 @app.command()
 def config(template: bool = typer.Option(False, "--template", help="Write a commented starter pipeline."),
            check: Optional[Path] = typer.Option(None, "--check", help="Validate a pipeline file and report every problem."),
-           path: Optional[Path] = typer.Argument(None, help="Where to write the template [stdout].")):
+           path: Optional[Path] = typer.Argument(None, help="Where to write the template (default: stdout).")):
     """Write a starter pipeline file, or check one."""
     from .pipeline import load_pipeline, template_text
     if check is not None:
