@@ -235,15 +235,19 @@ def read_frame_positions(path: Path) -> dict[str, float]:
         raise PhenoError(path, f"frame {twice[0]} appears more than once")
     if "position_m" in table.columns:
         pos = pd.to_numeric(table["position_m"], errors="coerce")
-        bad = names[~np.isfinite(pos.to_numpy(float))].tolist()
-        if bad:
-            raise PhenoError(path, f"position_m is not a finite number for frame {bad[0]}")
+        bad = np.flatnonzero(~np.isfinite(pos.to_numpy(float)))
+        if len(bad):
+            raise PhenoError(path, f"position_m is not a finite number for frame {names.iloc[bad[0]]} "
+                                   f"in row {bad[0] + 2}")
         return dict(zip(names, pos.astype(float)))
     if {"latitude", "longitude"} <= set(table.columns):
-        lat = pd.to_numeric(table["latitude"], errors="coerce").to_numpy()
-        lon = pd.to_numeric(table["longitude"], errors="coerce").to_numpy()
-        if not (np.isfinite(lat).all() and np.isfinite(lon).all()):
-            raise PhenoError(path, "latitude/longitude has a value that is not a finite number")
+        lat = pd.to_numeric(table["latitude"], errors="coerce").to_numpy(float)
+        lon = pd.to_numeric(table["longitude"], errors="coerce").to_numpy(float)
+        for col, v in (("latitude", lat), ("longitude", lon)):
+            bad = np.flatnonzero(~np.isfinite(v))
+            if len(bad):
+                raise PhenoError(path, f"{col} is not a finite number for frame {names.iloc[bad[0]]} "
+                                       f"in row {bad[0] + 2}")
         return dict(zip(names, positions_from_latlon(lat, lon)))
     raise PhenoError(path, "needs column 'position_m' or columns 'latitude' and 'longitude'")
 
