@@ -74,7 +74,8 @@ def _read_table(path: Path) -> pd.DataFrame:
 
     Headers and cells may have spaces after the commas; a semicolon-separated file with decimal
     commas (as Excel writes CSV in much of Europe) is read as such; a row with more fields than the
-    header is an error naming its line, where pandas would silently shift the columns.
+    header is an error naming its line, where pandas would silently shift the columns. Blank lines
+    are skipped; ``attrs["lines"]`` holds each row's line number in the file, for messages.
     """
     import csv
     try:
@@ -88,7 +89,7 @@ def _read_table(path: Path) -> pd.DataFrame:
     if not rows:
         raise PhenoError(path, "cannot read CSV: the file is empty")
     header = [h.strip() for h in rows[0]]
-    body = []
+    body, at = [], []
     for k, r in enumerate(rows[1:], start=2):
         if not any(c.strip() for c in r):
             continue                                         # a blank line
@@ -100,7 +101,10 @@ def _read_table(path: Path) -> pd.DataFrame:
         if sep == ";":
             cells = [c.replace(",", ".") for c in cells]     # decimal commas
         body.append(cells)
-    return pd.DataFrame(body, columns=header, dtype=str)
+        at.append(k)
+    table = pd.DataFrame(body, columns=header, dtype=str)
+    table.attrs["lines"] = at
+    return table
 
 
 def _files_in(folder: Path, exts, skipped: list | None = None, what: str = "image") -> dict[str, Path]:
@@ -238,7 +242,7 @@ def read_frame_positions(path: Path) -> dict[str, float]:
         bad = np.flatnonzero(~np.isfinite(pos.to_numpy(float)))
         if len(bad):
             raise PhenoError(path, f"position_m is not a finite number for frame {names.iloc[bad[0]]} "
-                                   f"in row {bad[0] + 2}")
+                                   f"on line {table.attrs['lines'][bad[0]]}")
         return dict(zip(names, pos.astype(float)))
     if {"latitude", "longitude"} <= set(table.columns):
         lat = pd.to_numeric(table["latitude"], errors="coerce").to_numpy(float)
@@ -247,7 +251,7 @@ def read_frame_positions(path: Path) -> dict[str, float]:
             bad = np.flatnonzero(~np.isfinite(v))
             if len(bad):
                 raise PhenoError(path, f"{col} is not a finite number for frame {names.iloc[bad[0]]} "
-                                       f"in row {bad[0] + 2}")
+                                       f"on line {table.attrs['lines'][bad[0]]}")
         return dict(zip(names, positions_from_latlon(lat, lon)))
     raise PhenoError(path, "needs column 'position_m' or columns 'latitude' and 'longitude'")
 
@@ -260,14 +264,14 @@ def read_plots(path: Path) -> pd.DataFrame:
         raise PhenoError(path, f"missing column(s) {', '.join(missing)}")
     ids = table["plot_id"].str.strip()
     if (ids == "").any():
-        raise PhenoError(path, f"plot_id is empty in row {int((ids == '').to_numpy().argmax()) + 2}")
+        raise PhenoError(path, f"plot_id is empty on line {table.attrs['lines'][int((ids == '').to_numpy().argmax())]}")
     if ids.duplicated().any():
         raise PhenoError(path, f"plot {ids[ids.duplicated()].iloc[0]} appears more than once")
     for col in ("start_m", "end_m"):
         table[col] = pd.to_numeric(table[col], errors="coerce")
         bad = ~np.isfinite(table[col].to_numpy(float))
         if bad.any():
-            raise PhenoError(path, f"{col} is not a finite number in row {int(bad.argmax()) + 2}")
+            raise PhenoError(path, f"{col} is not a finite number on line {table.attrs['lines'][int(bad.argmax())]}")
     bad = table[table["end_m"] <= table["start_m"]]
     if len(bad):
         raise PhenoError(path, f"plot {bad['plot_id'].iloc[0]} has end_m <= start_m")
