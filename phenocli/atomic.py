@@ -34,27 +34,29 @@ def atomic_write_bytes(path: str | Path, data: bytes) -> None:
     atomic_write(path, lambda fh: fh.write(data))
 
 
-def check_out_folder(out: str | Path) -> None:
+def check_out_folder(out: str | Path, probe: bool = True) -> None:
     """PhenoError naming ``out`` unless it is, or can become, a folder this process can write: an
-    existing file, a file where one of its parent folders should be, or a folder that cannot be
-    made or written is found before any work rather than after it."""
+    existing file, a file where one of its parent folders should be, or (with ``probe``; a dry run
+    writes nothing) a folder that cannot be made or written is found before any work rather than
+    after it. The probe leaves nothing behind: folders it made are removed again."""
     out = Path(out)
     if out.exists() and not out.is_dir():
         raise PhenoError(out, "--out exists and is not a folder")
-    blocked = next((p for p in out.resolve().parents if p.exists() and not p.is_dir()), None)
+    target = out.resolve()      # made as resolved, so a path through x/.. makes no x
+    blocked = next((p for p in target.parents if p.exists() and not p.is_dir()), None)
     if blocked is not None:
         raise PhenoError(out, f"cannot create --out: {blocked} is a file, not a folder")
-    # a folder that cannot be made or written (permissions, a read-only or special file system) is
-    # found now too: the folders made for the test are removed again, so a failed check leaves nothing
-    missing, p = [], out.resolve()
+    if not probe:
+        return
+    missing, p = [], target
     while not p.exists():
         missing.append(p)
         p = p.parent
     try:
-        out.mkdir(parents=True, exist_ok=True)
-        fd, probe = tempfile.mkstemp(dir=out, prefix=".phenocli-probe.", suffix=".tmp")
+        target.mkdir(parents=True, exist_ok=True)
+        fd, name = tempfile.mkstemp(dir=target, prefix=".phenocli-probe.", suffix=".tmp")
         os.close(fd)
-        os.unlink(probe)
+        os.unlink(name)
     except OSError as exc:
         raise PhenoError(out, f"cannot create or write --out: {exc.strerror or exc}") from None
     finally:

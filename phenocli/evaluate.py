@@ -226,6 +226,15 @@ def r_squared(measured, truth) -> float:
     return 1.0 - float(((m - t) ** 2).sum()) / ss_tot if ss_tot > 0 else math.nan
 
 
+def _run_input_folder(run_dir: Path) -> Path | None:
+    """The input folder a run's run.json names (None without one)."""
+    try:
+        folder = json.loads((run_dir / "run.json").read_text()).get("inputs", {}).get("folder")
+    except (OSError, ValueError, AttributeError):
+        return None
+    return Path(folder) if isinstance(folder, str) else None
+
+
 def evaluate_run(run_dir: Path, truth_coco: Path, row_csv: Path | None, out: Path) -> pd.DataFrame:
     """Compare a run's outputs with the truth and write OUT/metrics.csv, the per-item tables and PNG charts.
 
@@ -256,10 +265,14 @@ def evaluate_run(run_dir: Path, truth_coco: Path, row_csv: Path | None, out: Pat
     inputs = [Path(truth_coco)] + ([Path(row_csv)] if row_csv is not None else []) + [
         run_dir / n for n in ("stalks.csv", "detections.json", "plots.csv", "frames.csv", "run.json")]
     written = {(out / name).resolve() for name in OUTPUTS}
-    clash = next((p for p in inputs if p.resolve() in written), None)
+    clash = next((p for p in inputs if p.exists() and p.resolve() in written), None)
     if clash is not None:
         raise PhenoError(out, f"--out would overwrite {clash}, which the evaluation reads: give another folder "
                               "(the default is RUN/evaluation)")
+    source = _run_input_folder(run_dir)
+    if source is not None and source.resolve() == out.resolve():
+        raise PhenoError(out, "--out is the folder the run read its frames from: its plots.csv would be "
+                              "replaced; give another folder (the default is RUN/evaluation)")
     truth = load_coco_detections(truth_coco)
     sizes = {frame_name_of(im["file_name"]): (im["height"], im["width"]) for im in data["images"]}
     if (run_dir / "detections.json").exists():
@@ -273,7 +286,10 @@ def evaluate_run(run_dir: Path, truth_coco: Path, row_csv: Path | None, out: Pat
             pred.setdefault(r.frame, []).append(Detection(r.det_id, r.x1, r.y1, r.x2, r.y2, r.score))
     # score only the frames this run processed (a run over part of a labelled set is common)
     truth = {k: v for k, v in truth.items() if k in pred}
-    if pred and not truth:
+    if not pred:
+        raise PhenoError(run_dir, "the run holds no processed frame to score (did every frame fail? see "
+                                  "failures.csv)")
+    if not truth:
         raise PhenoError(Path(truth_coco), f"names none of the run's {len(pred)} frame(s) (the run has "
                                            f"{sorted(pred)[0]!r}, the truth {sorted(sizes)[0] if sizes else 'no image'!r}): "
                                            "is it the truth of another folder?")

@@ -141,13 +141,18 @@ def load_pair(frame: Frame, calib: StereoCalibration) -> tuple[np.ndarray, np.nd
     return calib.rectify(left, right)
 
 
+def _version() -> str:
+    from . import __version__     # read when called: the version of the code that runs
+    return __version__
+
+
 class Run:
     """One pipeline run; see ``run_pipeline``."""
 
     def __init__(self, pipeline: Pipeline, opts: RunOptions):
         self.pipeline, self.opts = pipeline, opts
         self.out = Path(opts.out)
-        check_out_folder(self.out)
+        check_out_folder(self.out, probe=not opts.dry_run)
         if self.out.resolve() == Path(opts.input).resolve():
             raise PhenoError(self.out, "--out is the input folder: the reports would overwrite its frames.csv, "
                                        "plots.csv and disparity/; give another folder")
@@ -323,7 +328,8 @@ class Run:
             self._mark_done("disparity", frame)
             # how it was made, for a later pipeline without the disparity stage that reuses it
             self.state.setdefault("disparity_made_with", {})[frame.name] = {
-                "inputs": self._signature(frame), "calibration_sha256": self.calib.sha256, "params": params}
+                "inputs": self._signature(frame), "calibration_sha256": self.calib.sha256, "params": params,
+                "phenocli": _version()}
             return d
         if cached.exists():
             if params is None:   # made by an earlier run: only for these images and this calibration
@@ -334,6 +340,9 @@ class Run:
                 if made["inputs"] != self._signature(frame) or made["calibration_sha256"] != self.calib.sha256:
                     raise FrameError(cached, "stale: made from other images or another calibration than this "
                                              "run's; run the disparity stage again")
+                if made.get("phenocli") != _version():
+                    raise FrameError(cached, f"stale: made by phenocli {made.get('phenocli') or 'before 0.1.0'}, "
+                                             f"this is {_version()}; run the disparity stage again")
                 self.reused_disparity.setdefault(json.dumps(made["params"], sort_keys=True), made["params"])
             d = disparity_io.read_disparity(cached)
             disparity_io.check_shape(d, (h, w), cached)

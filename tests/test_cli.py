@@ -91,7 +91,7 @@ def test_outputs_of_another_phenocli_version_are_redone(folder, monkeypatch):
     import phenocli
     inp, coco, out = folder
     assert "3 frame(s) processed" in invoke("width", inp, "-d", coco, "-o", out, "-q").output
-    monkeypatch.setattr(phenocli, "__version__", "99.0.0")     # an upgrade: run.json will name it
+    monkeypatch.setattr(phenocli, "__version__", "99.0.0")     # an upgrade
     assert "3 frame(s) processed" in invoke("width", inp, "-d", coco, "-o", out, "-q").output
     assert "0 frame(s) processed, 3 already done" in invoke("width", inp, "-d", coco, "-o", out, "-q").output
 
@@ -442,6 +442,11 @@ def test_an_out_that_cannot_be_made_is_found_before_any_work(folder, tmp_path):
     assert "unexpected error" not in r.output
     check_out_folder(tmp_path / "new" / "deeper")        # writable: fine, and the test leaves no folder
     assert not (tmp_path / "new").exists()
+    check_out_folder(tmp_path / "x" / ".." / "y")         # made as resolved: no x/ either
+    assert not (tmp_path / "x").exists() and not (tmp_path / "y").exists()
+    # a dry run writes nothing, so it may look at a folder it could not write
+    r = invoke("width", inp, "-d", coco, "-o", "/proc/phenocli-test/out", "-q", "--dry-run")
+    assert r.exit_code == 0 and "process  f0" in r.output, r.output
 
 
 def test_one_gain_for_both_views_of_a_sixteen_bit_pair(folder):
@@ -491,6 +496,22 @@ def test_cached_disparity_is_reused_only_for_the_images_it_was_made_from(tmp_pat
     assert r.exit_code == 1
     fail = pd.read_csv(out / "failures.csv")
     assert list(fail["frame"]) == ["frame_0001"] and "stale" in fail.loc[0, "problem"]
+
+
+def test_cached_disparity_of_another_phenocli_version_is_stale(tmp_path, monkeypatch):
+    import phenocli
+    from phenocli.synth import write_scene
+    scene = tmp_path / "scene"
+    write_scene(scene, frames=1, seed=4, width=320, height=240, truth_disparity=False)
+    out, coco = tmp_path / "out", scene / "truth" / "coco.json"
+    assert invoke("disparity", scene, "-o", out, "-q", "--set", "disparity.num_disparities=64").exit_code == 0
+    pipe = tmp_path / "widths.yaml"
+    pipe.write_text("stages:\n  - width: {}\n  - count: {}\n")
+    monkeypatch.setattr(phenocli, "__version__", "99.0.0")
+    r = invoke("run", pipe, scene, "-d", coco, "-o", out, "-q")
+    assert r.exit_code == 1
+    problem = pd.read_csv(out / "failures.csv").loc[0, "problem"]
+    assert "made by phenocli 0.1.0, this is 99.0.0" in problem
 
 
 def test_reports_of_stages_a_run_does_not_have_are_removed(folder):

@@ -195,6 +195,16 @@ def test_evaluate_refuses_an_out_that_would_overwrite_what_it_reads(measured):
     r = CliRunner().invoke(app, ["evaluate", str(run), "--truth", str(coco), "--row", str(row), "--out", str(run)])
     assert r.exit_code == 2 and "would overwrite" in r.output and str(run / "plots.csv") in r.output
     assert (run / "plots.csv").read_bytes() == before and not (run / "metrics.csv").exists()
+    # the folder the run read its frames from holds the user's plots.csv
+    inp = run.parent / "in"
+    (inp / "plots.csv").write_text("plot_id,start_m,end_m\nP1,0,1\n")
+    r = CliRunner().invoke(app, ["evaluate", str(run), "--truth", str(coco), "--out", str(inp)])
+    assert r.exit_code == 2 and "the folder the run read its frames from" in r.output
+    assert (inp / "plots.csv").read_text() == "plot_id,start_m,end_m\nP1,0,1\n"
+    # a run without plots.csv may be evaluated into itself: nothing of it is overwritten
+    (run / "plots.csv").unlink()
+    r = CliRunner().invoke(app, ["evaluate", str(run), "--truth", str(coco), "--out", str(run)])
+    assert r.exit_code == 0 and (run / "metrics.csv").exists()
 
 
 def test_truth_of_other_frames_is_an_error_not_a_perfect_score(measured, tmp_path):
@@ -209,6 +219,21 @@ def test_truth_of_other_frames_is_an_error_not_a_perfect_score(measured, tmp_pat
     with pytest.raises(PhenoError, match="names none of the run's 3 frame"):
         evaluate_run(run, other, None, tmp_path / "eval")
     assert (tmp_path / "eval" / "metrics.csv").exists()      # the earlier evaluation is untouched
+
+
+def test_a_run_whose_frames_all_failed_is_no_perfect_score(tmp_path):
+    from typer.testing import CliRunner
+
+    from constructed import write_input_folder
+    from phenocli.cli import app
+    from phenocli.errors import PhenoError
+    coco = write_input_folder(tmp_path / "in")
+    for npy in (tmp_path / "in" / "disparity").glob("*.npy"):
+        np.save(npy, np.zeros((5, 5), np.float32))           # every frame fails
+    r = CliRunner().invoke(app, ["width", str(tmp_path / "in"), "-d", str(coco), "-o", str(tmp_path / "out"), "-q"])
+    assert r.exit_code == 1
+    with pytest.raises(PhenoError, match="no processed frame to score"):
+        evaluate_run(tmp_path / "out", coco, None, tmp_path / "eval")
 
 
 def test_labels_without_calipers_widths_give_detection_figures_and_no_width_error(measured, tmp_path):
