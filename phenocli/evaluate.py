@@ -280,7 +280,12 @@ def evaluate_run(run_dir: Path, truth_coco: Path, row_csv: Path | None, out: Pat
     else:
         s = pd.read_csv(stalks_path, dtype={"frame": str})
         frames_csv = run_dir / "frames.csv"
-        done = pd.read_csv(frames_csv, dtype={"frame": str})["frame"] if frames_csv.exists() else s["frame"]
+        if frames_csv.exists():
+            done = list(pd.read_csv(frames_csv, dtype={"frame": str})["frame"])
+        else:   # the per-frame tables: a frame with no stalk found is scored too (its misses count)
+            failures = run_dir / "failures.csv"
+            failed = set(pd.read_csv(failures, dtype={"frame": str})["frame"]) if failures.exists() else set()
+            done = sorted({p.stem for p in (run_dir / "stalks").glob("*.csv")} - failed) or list(s["frame"])
         pred = {name: [] for name in done}
         for r in s.itertuples(index=False):
             pred.setdefault(r.frame, []).append(Detection(r.det_id, r.x1, r.y1, r.x2, r.y2, r.score))

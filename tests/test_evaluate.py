@@ -259,3 +259,23 @@ def test_labels_without_calipers_widths_give_detection_figures_and_no_width_erro
     from phenocli.errors import PhenoError
     with pytest.raises(PhenoError, match=r"annotations\[0\] has diameter_mm '20'"):
         evaluate_run(run, bare, None, tmp_path / "eval")
+
+
+def test_a_frame_where_a_width_only_run_found_nothing_counts_its_misses(tmp_path):
+    from typer.testing import CliRunner
+
+    from constructed import write_input_folder
+    from phenocli.cli import app
+    coco = write_input_folder(tmp_path / "in")
+    dets = json.loads(coco.read_text())
+    f2 = next(im["id"] for im in dets["images"] if im["file_name"].endswith("f2.png"))
+    dets["annotations"] = [a for a in dets["annotations"] if a["image_id"] != f2]   # the run misses f2's stalk
+    (tmp_path / "dets.json").write_text(json.dumps(dets))
+    pipe = tmp_path / "widths.yaml"
+    pipe.write_text("stages:\n  - width: {}\n")                  # no count: no frames.csv, no detections.json
+    r = CliRunner().invoke(app, ["run", str(pipe), str(tmp_path / "in"), "-d", str(tmp_path / "dets.json"),
+                                 "-o", str(tmp_path / "out"), "-q"])
+    assert r.exit_code == 0, r.output
+    assert not (tmp_path / "out" / "frames.csv").exists() and not (tmp_path / "out" / "detections.json").exists()
+    got = dict(zip(*evaluate_run(tmp_path / "out", coco, None, tmp_path / "eval")[["metric", "value"]].to_numpy().T))
+    assert got["det_n_frames"] == 3 and got["det_fn"] == 1 and got["det_recall"] == pytest.approx(2 / 3)
