@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import copy
 import json
+import time
 import traceback
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -34,6 +35,7 @@ from .stages import segment as segment_stage
 from .stages import width as width_stage
 
 FAILURE_COLUMNS = ["frame", "stage", "file", "problem"]
+STATE_SAVE_S = 5.0   # seconds between saves of OUT/.phenocli/state.json during a run
 
 
 @dataclass
@@ -482,8 +484,17 @@ class Run:
         per_frame = any(n in PER_FRAME for n, _ in self.pipeline.stages)
         frames = self.disc.frames
         if per_frame:
-            for frame in tqdm(frames, desc=f"{self.pipeline.name}", unit="frame", disable=not self.opts.progress):
-                self._frame(frame)
+            # the state grows by about 1 kB a frame: rewritten after every one of 10 000 frames it
+            # would cost tens of GB of writes, so it is saved every few seconds, at the end, and when
+            # the run is stopped; a kill in between only redoes the frames of those seconds
+            saved = time.monotonic()
+            try:
+                for frame in tqdm(frames, desc=f"{self.pipeline.name}", unit="frame", disable=not self.opts.progress):
+                    self._frame(frame)
+                    if time.monotonic() - saved >= STATE_SAVE_S:
+                        atomic_write_json(self.state, self._state_path())
+                        saved = time.monotonic()
+            finally:
                 atomic_write_json(self.state, self._state_path())
         if self.pipeline.params("detect") is not None or self.pipeline.params("segment") is not None:
             self._write_detections()

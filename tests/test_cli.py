@@ -96,6 +96,31 @@ def test_outputs_of_another_phenocli_version_are_redone(folder, monkeypatch):
     assert "0 frame(s) processed, 3 already done" in invoke("width", inp, "-d", coco, "-o", out, "-q").output
 
 
+def test_a_stopped_run_keeps_the_frames_it_finished(folder, monkeypatch):
+    import phenocli.runner as runner
+    inp, coco, out = folder
+    monkeypatch.setattr(runner, "STATE_SAVE_S", 1e9)      # no save during the run: only the final one
+    real, seen = runner.Run._width, []
+
+    def width_then_stop(self, frame, *a):
+        if seen:
+            raise KeyboardInterrupt                       # Ctrl-C in the second frame
+        seen.append(frame.name)
+        return real(self, frame, *a)
+    monkeypatch.setattr(runner.Run, "_width", width_then_stop)
+    with pytest.raises(KeyboardInterrupt):
+        from phenocli.pipeline import load_pipeline
+        runner.run_pipeline(load_pipeline("width"), runner.RunOptions(input=inp, out=out, detections=coco,
+                                                                      progress=False))
+    monkeypatch.setattr(runner.Run, "_width", real)
+    saves, write = [], runner.atomic_write_json
+    monkeypatch.setattr(runner, "atomic_write_json",
+                        lambda obj, path: (saves.append(path.name), write(obj, path))[1])
+    r = invoke("width", inp, "-d", coco, "-o", out, "-q")
+    assert r.exit_code == 0 and "2 frame(s) processed, 1 already done" in r.output
+    assert saves.count("state.json") == 1      # once for the run, not once a frame
+
+
 def test_detections_that_the_run_would_replace_are_refused(folder):
     inp, coco, out = folder
     out.mkdir()
