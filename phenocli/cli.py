@@ -444,9 +444,21 @@ def config(template: bool = typer.Option(False, "--template", help="Write a comm
         typer.echo(f"wrote {path}")
 
 
+def exit_on_sigterm() -> None:
+    """Make SIGTERM (cron's and ``timeout``'s stop, a shutdown) end the run as Ctrl-C does: Python's
+    default would end the process on the spot, skipping the saves that a stopped run makes on its
+    way out (state.json, temporary files removed). Exit status 143, as the shell reports a SIGTERM."""
+    import signal
+
+    def stop(signum, frame):
+        raise SystemExit(128 + signum)
+    signal.signal(signal.SIGTERM, stop)
+
+
 def main_entry() -> None:
     """The console script: unexpected errors become one line (PHENOCLI_DEBUG=1 shows the traceback)."""
     import os
+    exit_on_sigterm()
     try:
         app()
     except Exception as exc:  # a bug or an unforeseen input: still one line, and a distinct exit code

@@ -121,6 +121,37 @@ def test_a_stopped_run_keeps_the_frames_it_finished(folder, monkeypatch):
     assert saves.count("state.json") == 1      # once for the run, not once a frame
 
 
+def test_a_sigterm_stops_a_run_as_ctrl_c_does(folder, monkeypatch):
+    import os
+    import signal
+
+    import phenocli.runner as runner
+    from phenocli.cli import exit_on_sigterm
+    from phenocli.pipeline import load_pipeline
+    inp, coco, out = folder
+    monkeypatch.setattr(runner, "STATE_SAVE_S", 1e9)
+    real, seen = runner.Run._width, []
+
+    def width_then_term(self, frame, *a):
+        if seen:
+            os.kill(os.getpid(), signal.SIGTERM)          # cron's timeout, in the second frame
+        seen.append(frame.name)
+        return real(self, frame, *a)
+    monkeypatch.setattr(runner.Run, "_width", width_then_term)
+    before = signal.getsignal(signal.SIGTERM)
+    try:
+        exit_on_sigterm()
+        with pytest.raises(SystemExit) as stopped:
+            runner.run_pipeline(load_pipeline("width"), runner.RunOptions(input=inp, out=out, detections=coco,
+                                                                          progress=False))
+    finally:
+        signal.signal(signal.SIGTERM, before)
+    assert stopped.value.code == 143
+    monkeypatch.setattr(runner.Run, "_width", real)
+    r = invoke("width", inp, "-d", coco, "-o", out, "-q")
+    assert r.exit_code == 0 and "2 frame(s) processed, 1 already done" in r.output
+
+
 def test_detections_that_the_run_would_replace_are_refused(folder):
     inp, coco, out = folder
     out.mkdir()
