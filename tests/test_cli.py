@@ -534,14 +534,21 @@ def test_one_odd_sized_first_frame_is_skipped_not_fatal(folder):
     assert len(pd.read_csv(out / "frames.csv")) == 2
 
 
-def test_cached_disparity_is_reused_only_for_the_images_it_was_made_from(tmp_path):
+def _disparity_run_then_a_widths_pipeline(tmp_path, frames: int):
+    """A generated scene whose disparity a `phenocli disparity` run made into OUT, and a pipeline
+    without the disparity stage that reads it: (scene, out, truth coco, pipeline file)."""
     from phenocli.synth import write_scene
     scene = tmp_path / "scene"
-    write_scene(scene, frames=2, seed=4, width=320, height=240, truth_disparity=False)
+    write_scene(scene, frames=frames, seed=4, width=320, height=240, truth_disparity=False)
     out, coco = tmp_path / "out", scene / "truth" / "coco.json"
     assert invoke("disparity", scene, "-o", out, "-q", "--set", "disparity.num_disparities=64").exit_code == 0
     pipe = tmp_path / "widths.yaml"
     pipe.write_text("stages:\n  - width: {}\n  - count: {}\n")
+    return scene, out, coco, pipe
+
+
+def test_cached_disparity_is_reused_only_for_the_images_it_was_made_from(tmp_path):
+    scene, out, coco, pipe = _disparity_run_then_a_widths_pipeline(tmp_path, 2)
     r = invoke("run", pipe, scene, "-d", coco, "-o", out, "-q")
     assert r.exit_code == 0, r.output
     prov = json.loads((out / "run.json").read_text())
@@ -556,13 +563,7 @@ def test_cached_disparity_is_reused_only_for_the_images_it_was_made_from(tmp_pat
 
 def test_cached_disparity_of_another_phenocli_version_is_stale(tmp_path, monkeypatch):
     import phenocli
-    from phenocli.synth import write_scene
-    scene = tmp_path / "scene"
-    write_scene(scene, frames=1, seed=4, width=320, height=240, truth_disparity=False)
-    out, coco = tmp_path / "out", scene / "truth" / "coco.json"
-    assert invoke("disparity", scene, "-o", out, "-q", "--set", "disparity.num_disparities=64").exit_code == 0
-    pipe = tmp_path / "widths.yaml"
-    pipe.write_text("stages:\n  - width: {}\n  - count: {}\n")
+    scene, out, coco, pipe = _disparity_run_then_a_widths_pipeline(tmp_path, 1)
     monkeypatch.setattr(phenocli, "__version__", "99.0.0")
     r = invoke("run", pipe, scene, "-d", coco, "-o", out, "-q")
     assert r.exit_code == 1
