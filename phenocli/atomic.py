@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import os
 import tempfile
+import time
 from pathlib import Path
 from typing import BinaryIO, Callable
 
@@ -32,6 +33,23 @@ def atomic_write(path: str | Path, write: Callable[[BinaryIO], object]) -> None:
 
 def atomic_write_bytes(path: str | Path, data: bytes) -> None:
     atomic_write(path, lambda fh: fh.write(data))
+
+
+class Throttled:
+    """``action`` run at most every ``seconds`` by :meth:`maybe`, and at once by :meth:`now`: for a
+    state file that grows with the batch, which saved after every item would cost writes quadratic
+    in the batch's length."""
+
+    def __init__(self, seconds: float, action: Callable[[], object]):
+        self.seconds, self.action, self.last = float(seconds), action, time.monotonic()
+
+    def maybe(self) -> None:
+        if time.monotonic() - self.last >= self.seconds:
+            self.now()
+
+    def now(self) -> None:
+        self.action()
+        self.last = time.monotonic()
 
 
 def check_out_folder(out: str | Path, probe: bool = True) -> None:

@@ -76,9 +76,10 @@ def read_truth_row(path: Path) -> pd.DataFrame:
     return row.assign(position_m=pos)
 
 
-def truth_boxes(coco_path: Path) -> pd.DataFrame:
-    """Truth annotations as a table: frame, ann_id, x1, y1, x2, y2 and any extra keys (diameter_mm, …)."""
-    data = json.loads(Path(coco_path).read_text())
+def truth_boxes(coco_path: Path, data: dict | None = None) -> pd.DataFrame:
+    """Truth annotations as a table: frame, ann_id, x1, y1, x2, y2 and any extra keys (diameter_mm, …).
+    ``data``: the file already parsed (it is then not read again)."""
+    data = json.loads(Path(coco_path).read_text()) if data is None else data
     names = {im["id"]: frame_name_of(im["file_name"]) for im in data["images"]}
     rows = []
     for a in data["annotations"]:
@@ -170,9 +171,10 @@ def count_errors(plots: pd.DataFrame, truth_row: pd.DataFrame, frames: pd.DataFr
     return out
 
 
-def load_coco_detections(path: Path) -> dict[str, list[Detection]]:
-    """{frame: detections} of any COCO file (scores default to 1), without checking against a folder."""
-    data = json.loads(Path(path).read_text())
+def load_coco_detections(path: Path, data: dict | None = None) -> dict[str, list[Detection]]:
+    """{frame: detections} of any COCO file (scores default to 1), without checking against a folder;
+    ``data``: the file already parsed."""
+    data = json.loads(Path(path).read_text()) if data is None else data
     names = {im["id"]: frame_name_of(im["file_name"]) for im in data["images"]}
     out: dict[str, list[Detection]] = {n: [] for n in names.values()}
     for a in data["annotations"]:
@@ -273,7 +275,7 @@ def evaluate_run(run_dir: Path, truth_coco: Path, row_csv: Path | None, out: Pat
     if source is not None and source.resolve() == out.resolve():
         raise PhenoError(out, "--out is the folder the run read its frames from: its plots.csv would be "
                               "replaced; give another folder (the default is RUN/evaluation)")
-    truth = load_coco_detections(truth_coco)
+    truth = load_coco_detections(truth_coco, data)
     sizes = {frame_name_of(im["file_name"]): (im["height"], im["width"]) for im in data["images"]}
     if (run_dir / "detections.json").exists():
         pred = load_coco_detections(run_dir / "detections.json")
@@ -303,7 +305,7 @@ def evaluate_run(run_dir: Path, truth_coco: Path, row_csv: Path | None, out: Pat
     files: dict[str, object] = {}     # name in OUT -> DataFrame (CSV) or PNG image
     notes = []
     if stalks_path.exists():
-        tb = truth_boxes(truth_coco)
+        tb = truth_boxes(truth_coco, data)
         tb = tb[tb["frame"].isin(list(pred))]
         errs = width_errors(pd.read_csv(stalks_path, dtype={"frame": str}), tb)
         ok = errs[errs["status"] == "ok"]

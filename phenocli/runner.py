@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import copy
 import json
-import time
 import traceback
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -20,7 +19,7 @@ import pandas as pd
 from tqdm import tqdm
 
 from . import disparity_io
-from .atomic import atomic_write_bytes, check_out_folder
+from .atomic import Throttled, atomic_write_bytes, check_out_folder
 from .calibration import StereoCalibration, load_calibration
 from .detections import Detection, load_detections, read_frame_detections, write_coco, write_frame_detections
 from .errors import FrameError, PhenoError
@@ -35,7 +34,7 @@ from .stages import segment as segment_stage
 from .stages import width as width_stage
 
 FAILURE_COLUMNS = ["frame", "stage", "file", "problem"]
-STATE_SAVE_S = 5.0   # seconds between saves of OUT/.phenocli/state.json during a run
+STATE_SAVE_S = 5.0   # seconds between saves of OUT/.phenocli/state.json (and the stems' state) during a run
 
 
 @dataclass
@@ -487,15 +486,13 @@ class Run:
             # the state grows by about 1 kB a frame: rewritten after every one of 10 000 frames it
             # would cost tens of GB of writes, so it is saved every few seconds, at the end, and when
             # the run is stopped; a kill in between only redoes the frames of those seconds
-            saved = time.monotonic()
+            save = Throttled(STATE_SAVE_S, lambda: atomic_write_json(self.state, self._state_path()))
             try:
                 for frame in tqdm(frames, desc=f"{self.pipeline.name}", unit="frame", disable=not self.opts.progress):
                     self._frame(frame)
-                    if time.monotonic() - saved >= STATE_SAVE_S:
-                        atomic_write_json(self.state, self._state_path())
-                        saved = time.monotonic()
+                    save.maybe()
             finally:
-                atomic_write_json(self.state, self._state_path())
+                save.now()
         if self.pipeline.params("detect") is not None or self.pipeline.params("segment") is not None:
             self._write_detections()
         if self.pipeline.params("width") is not None:

@@ -28,12 +28,12 @@ import numpy as np
 import pandas as pd
 
 from .. import __version__
-from ..atomic import atomic_write_bytes, check_out_folder
+from ..atomic import Throttled, atomic_write_bytes, check_out_folder
 from ..errors import PhenoError
 from ..inputs import IMAGE_EXTS
 from ..metrics import pixel_counts, precision_recall_f1
 from ..reports import atomic_write_csv, atomic_write_json, sha256_file
-from ..runner import read_image
+from ..runner import STATE_SAVE_S, read_image
 from .methods import METHODS, StemModels, needed_models, overlay, recognise_stems, stem_regions
 
 WEIGHTS = {"maskrcnn": "stems_maskrcnn.pt", "cascade": "stems_cascade.pt"}
@@ -227,54 +227,59 @@ def run_stems(input: Path, out: Path, methods: list[str], *, truth: Path | None 
     res = StemsResult()
     rows, metric_rows = [], []
     pooled = {m: [0, 0, 0] for m in methods}
-    for path in tqdm(images, desc="stems", unit="image", disable=not progress, dynamic_ncols=True):
-        name = path.stem
-        try:
-            image = read_image(path)
-        except PhenoError as exc:
-            res.failures.append((name, str(exc)))
-            _forget(out, name, state)       # its masks from an earlier run are not this image's
-            continue
-        sig = f"{path.stat().st_size}:{path.stat().st_mtime_ns}"
-        targets = {m: out / "masks" / (f"{m}/{name}.png" if several else f"{name}.png") for m in methods}
-        masks = None
-        if several:
-            targets["_first"] = out / "masks" / f"{name}.png"   # the first method's, also written at the top
-        if state["done"].get(name) == sig and all(t.is_file() for t in targets.values()):
-            masks = {m: cv2.imread(str(t), cv2.IMREAD_GRAYSCALE) for m, t in targets.items() if m in methods}
-            if all(v is not None for v in masks.values()):
-                masks = {m: v > 127 for m, v in masks.items()}
-                res.reused += 1
-            else:
-                masks = None
-        if masks is None:
-            masks = recognise_stems(image, methods, models, dem_params)
-            for m, t in targets.items():
-                atomic_write_bytes(t, _png(masks[methods[0] if m == "_first" else m]))
-            state["done"][name] = sig
-            atomic_write_json(state, state_path)
-        res.images += 1
-        for m in methods:
-            for r in stem_regions(masks[m]):
-                rows.append({"frame": name, "method": m, **r})
-        if overlays:
-            atomic_write_bytes(out / "overlays" / f"{name}.png",
-                               cv2.imencode(".png", overlay(image, masks[methods[0]]))[1].tobytes())
-        if truth is not None:
-            if name not in truths:
-                res.failures.append((name, f"no truth mask {Path(truth) / (name + '.png')}"))
-                continue
+    # marks saved every few seconds and when the run stops, not after every image (see Throttled)
+    save = Throttled(STATE_SAVE_S, lambda: atomic_write_json(state, state_path))
+    try:
+        for path in tqdm(images, desc="stems", unit="image", disable=not progress, dynamic_ncols=True):
+            name = path.stem
             try:
-                t = _read_truth(truths[name], image.shape[:2])
+                image = read_image(path)
             except PhenoError as exc:
                 res.failures.append((name, str(exc)))
+                _forget(out, name, state)       # its masks from an earlier run are not this image's
                 continue
+            sig = f"{path.stat().st_size}:{path.stat().st_mtime_ns}"
+            targets = {m: out / "masks" / (f"{m}/{name}.png" if several else f"{name}.png") for m in methods}
+            masks = None
+            if several:
+                targets["_first"] = out / "masks" / f"{name}.png"   # the first method's, also written at the top
+            if state["done"].get(name) == sig and all(t.is_file() for t in targets.values()):
+                masks = {m: cv2.imread(str(t), cv2.IMREAD_GRAYSCALE) for m, t in targets.items() if m in methods}
+                if all(v is not None for v in masks.values()):
+                    masks = {m: v > 127 for m, v in masks.items()}
+                    res.reused += 1
+                else:
+                    masks = None
+            if masks is None:
+                masks = recognise_stems(image, methods, models, dem_params)
+                for m, t in targets.items():
+                    atomic_write_bytes(t, _png(masks[methods[0] if m == "_first" else m]))
+                state["done"][name] = sig
+                save.maybe()
+            res.images += 1
             for m in methods:
-                tp, fp, fn = pixel_counts(masks[m], t)
-                p, r, f1 = precision_recall_f1(tp, fp, fn)
-                metric_rows.append({"frame": name, "method": m, "tp": tp, "fp": fp, "fn": fn,
-                                    "precision": p, "recall": r, "f1": f1})
-                pooled[m] = [pooled[m][0] + tp, pooled[m][1] + fp, pooled[m][2] + fn]
+                for r in stem_regions(masks[m]):
+                    rows.append({"frame": name, "method": m, **r})
+            if overlays:
+                atomic_write_bytes(out / "overlays" / f"{name}.png",
+                                   cv2.imencode(".png", overlay(image, masks[methods[0]]))[1].tobytes())
+            if truth is not None:
+                if name not in truths:
+                    res.failures.append((name, f"no truth mask {Path(truth) / (name + '.png')}"))
+                    continue
+                try:
+                    t = _read_truth(truths[name], image.shape[:2])
+                except PhenoError as exc:
+                    res.failures.append((name, str(exc)))
+                    continue
+                for m in methods:
+                    tp, fp, fn = pixel_counts(masks[m], t)
+                    p, r, f1 = precision_recall_f1(tp, fp, fn)
+                    metric_rows.append({"frame": name, "method": m, "tp": tp, "fp": fp, "fn": fn,
+                                        "precision": p, "recall": r, "f1": f1})
+                    pooled[m] = [pooled[m][0] + tp, pooled[m][1] + fp, pooled[m][2] + fn]
+    finally:
+        save.now()
     cols = ["frame", "method", "stem_id", "area_px", "x1", "y1", "x2", "y2", "length_px", "width_px", "ratio", "kind"]
     atomic_write_csv(pd.DataFrame(rows, columns=cols), out / "stems.csv")
     res.outputs.append(out / "stems.csv")
@@ -293,7 +298,6 @@ def run_stems(input: Path, out: Path, methods: list[str], *, truth: Path | None 
         atomic_write_csv(pd.DataFrame(res.failures, columns=["frame", "problem"]), out / "failures.csv")
     elif (out / "failures.csv").exists():
         (out / "failures.csv").unlink()
-    atomic_write_json(state, state_path)
     atomic_write_json({"phenocli_version": __version__, "command": command, "input": str(Path(input).resolve()),
                        "methods": methods, "weights": {k: {"path": str(p), "sha256": sha256_file(p)}
                                                        for k, p in paths.items()},
