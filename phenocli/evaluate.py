@@ -151,7 +151,10 @@ def count_errors(plots: pd.DataFrame, truth_row: pd.DataFrame, frames: pd.DataFr
     The truth is counted over the same stretches of row as the run counted: with ``frames`` (the
     run's frames.csv, start_m/end_m per frame) the union of the frames' stretches inside the plot,
     so a stalk in a gap no frame saw is not held against the count; without it, covered_from_m to
-    covered_to_m. A plot no frame saw has NaN true stalks, and NaN error where no stalk is true.
+    covered_to_m, for plots the frames saw without a gap (length_m the whole covered span): where the
+    span is longer, the gaps' places are unknown, and counting the truth over the span but per metre of
+    the seen length would hold the gaps' stalks against the count. Such a plot, and a plot no frame
+    saw, has NaN true stalks; the error is NaN where no stalk is true.
     """
     out = plots[["plot_id", "start_m", "end_m", "covered_from_m", "covered_to_m", "length_m", "stalks"]].copy()
     pos = truth_row["position_m"].to_numpy(float)
@@ -162,6 +165,9 @@ def count_errors(plots: pd.DataFrame, truth_row: pd.DataFrame, frames: pd.DataFr
         stretches = [[(a, b)] if b > a else [] for a, b in zip(out["covered_from_m"], out["covered_to_m"])]
     length = out["length_m"].to_numpy(float)
     seen = np.isfinite(length) & (length > 0) & np.array([bool(s) for s in stretches])
+    if frames is None:
+        span = (out["covered_to_m"] - out["covered_from_m"]).to_numpy(float)
+        seen &= np.isclose(length, span, rtol=1e-6, atol=1e-6)
     out["stalks_per_m"] = np.where(seen, out["stalks"] / np.where(seen, length, 1.0), np.nan)
     true = np.array([np.count_nonzero(on_stretches(pos, s)) if ok else np.nan for s, ok in zip(stretches, seen)], float)
     out["true_stalks"] = pd.array([int(t) if ok else None for t, ok in zip(true, seen)], dtype="Int64")
@@ -327,6 +333,10 @@ def evaluate_run(run_dir: Path, truth_coco: Path, row_csv: Path | None, out: Pat
         frames = pd.read_csv(frames_csv, dtype={"frame": str}) if frames_csv.exists() else None
         ce = count_errors(pd.read_csv(run_dir / "plots.csv", dtype={"plot_id": str}), truth_row, frames)
         files["plots.csv"] = ce
+        gaps = ce["true_stalks"].isna() & (ce["length_m"] > 0)
+        if frames is None and gaps.any():
+            notes.append(f"{int(gaps.sum())} plot(s) not scored for counts: the run has no frames.csv to say "
+                         "where the gaps between its frames lie")
         seen = ce[ce["true_stalks"].notna()]   # plots no frame saw have nothing to compare
         seen = seen.assign(true_stalks=seen["true_stalks"].astype(int))
         tot_m, tot_t, length = int(seen["stalks"].sum()), int(seen["true_stalks"].sum()), float(seen["length_m"].sum())

@@ -17,14 +17,25 @@ from .atomic import atomic_write_bytes
 
 
 def atomic_write_csv(table: pd.DataFrame, path: Path) -> None:
-    """``table`` as CSV, written atomically. Numbers keep 6 significant digits, and positions and
-    lengths in metres (columns ending in ``_m``) at least 0.01 mm whatever their size: six digits
-    of a place 1.2 km along a row would be a centimetre, a third of the merge tolerance."""
+    """``table`` as CSV, written atomically. Numbers keep 6 significant digits, whole numbers all of
+    theirs (a count of 1234567 held as a float, as in metrics.csv's value column, is not 1.23457e+06),
+    and positions and lengths in metres (columns ending in ``_m``) at least 0.01 mm whatever their
+    size: six digits of a place 1.2 km along a row would be a centimetre, a third of the merge tolerance."""
     out = table.copy()
     for col in out.columns:
-        if str(col).endswith("_m") and pd.api.types.is_float_dtype(out[col]):
+        if not pd.api.types.is_float_dtype(out[col]):
+            continue
+        if str(col).endswith("_m"):
             out[col] = out[col].map(_metres)
+        elif (out[col].abs() >= 1e6).any():
+            out[col] = out[col].map(_number)
     atomic_write_bytes(path, out.to_csv(index=False, float_format="%.6g").encode())
+
+
+def _number(v: float) -> str:
+    if pd.isna(v):
+        return ""
+    return str(int(v)) if math.isfinite(v) and v == int(v) and abs(v) < 1e15 else f"{v:.6g}"
 
 
 def _metres(v: float) -> str:

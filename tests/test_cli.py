@@ -591,6 +591,15 @@ def test_places_along_a_long_row_keep_their_hundredth_of_a_millimetre(tmp_path):
     assert (tmp_path / "t.csv").read_text().splitlines()[1] == "1234.56789,9.23254"
 
 
+def test_large_whole_numbers_keep_every_digit(tmp_path):
+    from phenocli.reports import atomic_write_csv
+    # metrics.csv holds counts and figures in one float column
+    t = pd.DataFrame({"metric": ["det_n_gt", "det_f1", "big"], "value": [1234567.0, 0.94915261, 2.5e7 + 0.5]})
+    atomic_write_csv(t, tmp_path / "m.csv")
+    lines = (tmp_path / "m.csv").read_text().splitlines()
+    assert lines[1:] == ["det_n_gt,1234567", "det_f1,0.949153", "big,2.5e+07"]
+
+
 def test_a_calibration_without_size_takes_the_frames_common_size_not_the_first(folder):
     inp, coco, out = folder
     calib = inp / "calibration" / "calib.yaml"

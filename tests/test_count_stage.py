@@ -9,7 +9,7 @@ from phenocli.stages.count import count, covered_length, merge_views, same_frame
 
 FX, CX, W, B = 1000.0, 639.5, 1280, 0.06
 DEPTH = 0.7
-FOOT = W * DEPTH / FX  # 0.896 m seen per frame
+FOOT = W * DEPTH / FX - B  # 0.836 m of the 0.896 m in view is seen in stereo
 D_ROW = FX * B / DEPTH  # the left image's first ~86 columns have no stereo match
 
 
@@ -27,14 +27,16 @@ def observe(stalk_x, frame_pos, rng, jitter=0.004):
 
 def test_without_positions_counts_per_footprint():
     rng = np.random.default_rng(0)
-    stalks = observe(np.arange(0.05, 0.85, 0.1), [0.4], rng)  # 8 stalks in one frame's stereo footprint
+    # 50 stalks per metre along a row longer than the view: the frame counts the ones it sees in stereo
+    stalks = observe(np.arange(-0.5, 1.5, 0.02), [0.4], rng, jitter=0.0005)
     frames = pd.DataFrame({"frame": ["f0"], "image_width": [W], "position_m": [np.nan]})
     res = count(stalks, frames, None, FX, CX, B, {})
     assert set(res) == {"frames"}
     f = res["frames"].iloc[0]
-    assert f.n_stalks == 8
+    assert f.n_stalks in (41, 42)           # 0.836 m / 0.02 m
     assert f.footprint_m == pytest.approx(FOOT, rel=0.01)
-    assert f.stalks_per_m == pytest.approx(8 / FOOT, rel=0.01)
+    # the density of the row, not of the whole image width (which would read 46-47 stalks/m)
+    assert f.stalks_per_m == pytest.approx(50.0, rel=0.03)
 
 
 def test_overlapping_frames_merge_to_the_true_row_count():

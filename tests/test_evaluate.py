@@ -86,8 +86,12 @@ def test_count_errors_count_the_truth_only_where_the_frames_looked():
     assert ce.loc["A", "error_pct"] == pytest.approx(0.0)
     assert ce.loc["B", "true_stalks"] == 0 and math.isnan(ce.loc["B", "error_pct"])   # not inf
     assert pd.isna(ce.loc["C", "true_stalks"]) and math.isnan(ce.loc["C", "true_stalks_per_m"])
-    # without the frames the plot's covered span is all there is: the gap's stalk counts
-    assert count_errors(plots, truth).set_index("plot_id").loc["A", "true_stalks"] == 3
+    # without the frames the gap's place is unknown: A is not scored (its truth over the covered span
+    # per metre of the seen length would read 2.0/m against the 1.33/m true where the frames looked);
+    # B, seen without a gap, is scored over its span
+    alone = count_errors(plots, truth).set_index("plot_id")
+    assert pd.isna(alone.loc["A", "true_stalks"]) and math.isnan(alone.loc["A", "error_pct"])
+    assert alone.loc["B", "true_stalks"] == 0 and alone.loc["B", "stalks_per_m"] == pytest.approx(2.0)
 
 
 def test_a_measured_box_keeps_its_true_stalk_against_an_unmeasured_one():

@@ -1,7 +1,8 @@
 """Stalk counts per frame, per metre of row and per plot.
 
-Without frame positions, each frame's count is divided by its footprint at the stalks' depth
-(image width · Z / f). With positions (frames.csv), observations of the same stalk in overlapping
+Without frame positions, each frame's count is divided by its stereo footprint at the stalks'
+depth (image width · Z / f − B: the left image's first f·B/Z columns have no match in the right
+one, so no stalk there gets a depth or is counted). With positions (frames.csv), observations of the same stalk in overlapping
 frames are merged by their along-row position (frame position + stereo X) and depth, and the row's
 unique stalks are counted per plot over the length of row the frames actually covered.
 """
@@ -100,9 +101,11 @@ def frame_table(stalks: pd.DataFrame, frames: pd.DataFrame, fx: float, cx: float
                 blind: set | None = None) -> pd.DataFrame:
     """Per-frame counts. ``frames`` has frame, image_width, position_m (NaN when unknown).
 
-    footprint_m is the width of row the frame sees at the stalks' median depth in that frame (or at the
-    row's median depth when the frame has none). start_m/end_m place on the row, when the position is
-    known, the part seen in stereo: the left image's first f·B/Z columns have no match in the right one.
+    footprint_m is the width of row the frame sees in stereo at the stalks' median depth Z in that frame
+    (or at the row's median depth when the frame has none): image width · Z / f − B, since the left
+    image's first f·B/Z columns have no match in the right one and their stalks get no depth, so
+    stalks_per_m counts and measures over the same stretch. start_m/end_m place that part on the row
+    when the position is known.
     n_duplicates (frame -> boxes dropped as a second box on a stalk) fills the column of that name.
     Frames in ``blind`` had boxes but no stalk with a depth (no usable disparity): they saw no row
     in stereo, so they cover none (start_m/end_m and stalks_per_m NaN) rather than an empty stretch.
@@ -118,7 +121,7 @@ def frame_table(stalks: pd.DataFrame, frames: pd.DataFrame, fx: float, cx: float
             continue
         s = stalks[stalks["frame"] == fr.frame]
         z = float(np.nanmedian(s["depth_m"])) if s["depth_m"].notna().any() else row_depth_m
-        foot = fr.image_width * z / fx if math.isfinite(z) else math.nan
+        foot = fr.image_width * z / fx - baseline_m if math.isfinite(z) else math.nan
         left = (fx * baseline_m / row_depth_m - 0.5 - cx) * row_depth_m / fx
         right = (fr.image_width - 0.5 - cx) * row_depth_m / fx
         pos = fr.position_m
@@ -126,7 +129,7 @@ def frame_table(stalks: pd.DataFrame, frames: pd.DataFrame, fx: float, cx: float
         out.append({
             "frame": fr.frame, "position_m": pos, "n_stalks": len(s), "n_duplicates": int(n_dup.get(fr.frame, 0)),
             "depth_m": z, "footprint_m": foot,
-            "stalks_per_m": len(s) / foot if foot and math.isfinite(foot) else math.nan,
+            "stalks_per_m": len(s) / foot if math.isfinite(foot) and foot > 0 else math.nan,
             "start_m": a, "end_m": b,
         })
     return pd.DataFrame(out, columns=FRAME_COLUMNS)
