@@ -23,6 +23,7 @@ from .atomic import Throttled, atomic_write_bytes, check_out_folder
 from .calibration import StereoCalibration, load_calibration
 from .detections import Detection, load_detections, read_frame_detections, write_coco, write_frame_detections
 from .errors import FrameError, PhenoError
+from .imagefiles import bit_depth, jpeg_is_complete, read_image, read_raw, to_bgr8  # noqa: F401 (re-exported)
 from .inputs import Discovery, Frame, discover, read_frame_positions, read_plots
 from .pipeline import Pipeline
 from .reports import (atomic_write_csv, atomic_write_json, provenance, read_stalks_csv, sha256_file, sha256_listing,
@@ -64,61 +65,13 @@ class RunResult:
         return 1 if self.failures or self.skipped_inputs else 0
 
 
-def jpeg_is_complete(data: bytes) -> bool:
-    """False for a JPEG cut short: its last scan (SOS, FF DA) has no end-of-image marker (FF D9) after it.
-
-    OpenCV decodes such a file without an error (libjpeg only prints a warning and greys out the
-    rest), so a frame cut short by a full disk or a pulled card would pass for a real one.
-    Entropy-coded data cannot hold FF D9, so any after the last scan is the real end.
-    """
-    return data.rfind(b"\xff\xd9") > data.rfind(b"\xff\xda") >= 0
-
-
-def _read_raw(path: Path) -> np.ndarray:
-    """The image's pixels as stored (8- or 16-bit, 1, 3 or 4 channels); FrameError when unreadable."""
-    try:
-        data = Path(path).read_bytes()
-    except OSError as e:
-        raise FrameError(path, f"cannot read image: {e.strerror or e}") from None
-    if data[:2] == b"\xff\xd8" and not jpeg_is_complete(data):
-        raise FrameError(path, "truncated JPEG (no end-of-image marker after its last scan)")
-    img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED) if data else None
-    if img is None:
-        raise FrameError(path, "cannot read image (missing, truncated or not an image)")
-    if img.dtype not in (np.uint8, np.uint16):
-        raise FrameError(path, f"unsupported pixel type {img.dtype} (expected 8- or 16-bit)")
-    return img
-
-
-def _bit_depth(*images: np.ndarray) -> int:
-    """Bits used by 16-bit images (10–16: the largest value over all of them), at least 8."""
-    top = max(int(im.max()) for im in images)
-    return max(8, int(np.ceil(np.log2(top + 1))))
-
-
-def _to_bgr8(img: np.ndarray, bits: int) -> np.ndarray:
-    if img.dtype == np.uint16:
-        img = (img >> (bits - 8)).astype(np.uint8) if bits > 8 else img.astype(np.uint8)
-    if img.ndim == 2:
-        img = cv2.cvtColor(img, cv2.COLOR_GRAY2BGR)
-    elif img.shape[2] == 4:
-        img = cv2.cvtColor(img, cv2.COLOR_BGRA2BGR)
-    return img
-
-
-def read_image(path: Path) -> np.ndarray:
-    """An image as 8-bit BGR. 16-bit images (10–16 bits used) are scaled by their bit depth, not cut."""
-    img = _read_raw(path)
-    return _to_bgr8(img, _bit_depth(img) if img.dtype == np.uint16 else 8)
-
-
 def image_size(calib: StereoCalibration, frames: list[Frame]) -> tuple[int, int]:
     """(height, width) in pixels of the frames: the calibration's, else the first readable left
     image's; (0, 0) when neither is known."""
     if calib.image_size is not None:
         return calib.image_size[1], calib.image_size[0]
     for frame in frames:
-        img = cv2.imread(str(frame.left), cv2.IMREAD_GRAYSCALE)
+        img = cv2.imread(str(frame.left), cv2.IMREAD_GRAYSCALE | cv2.IMREAD_IGNORE_ORIENTATION)  # as read_raw: no EXIF turn
         if img is not None:
             return img.shape[:2]
     return 0, 0
@@ -126,14 +79,14 @@ def image_size(calib: StereoCalibration, frames: list[Frame]) -> tuple[int, int]
 
 def load_pair(frame: Frame, calib: StereoCalibration) -> tuple[np.ndarray, np.ndarray]:
     """The frame's rectified left and right images (BGR uint8)."""
-    raw_l, raw_r = _read_raw(frame.left), _read_raw(frame.right)
+    raw_l, raw_r = read_raw(frame.left), read_raw(frame.right)
     if raw_l.dtype == raw_r.dtype == np.uint16:
         # one gain for both views of a 16-bit pair: stereo matching compares their intensities
-        bits = _bit_depth(raw_l, raw_r)
-        left, right = _to_bgr8(raw_l, bits), _to_bgr8(raw_r, bits)
+        bits = bit_depth(raw_l, raw_r)
+        left, right = to_bgr8(raw_l, bits), to_bgr8(raw_r, bits)
     else:   # 8-bit, or one view 16-bit (converted separately): each by its own bit depth
-        left = _to_bgr8(raw_l, _bit_depth(raw_l) if raw_l.dtype == np.uint16 else 8)
-        right = _to_bgr8(raw_r, _bit_depth(raw_r) if raw_r.dtype == np.uint16 else 8)
+        left = to_bgr8(raw_l, bit_depth(raw_l) if raw_l.dtype == np.uint16 else 8)
+        right = to_bgr8(raw_r, bit_depth(raw_r) if raw_r.dtype == np.uint16 else 8)
     if left.shape != right.shape:
         raise FrameError(frame.right, f"is {right.shape[1]}×{right.shape[0]} but the left image is {left.shape[1]}×{left.shape[0]}")
     if calib.image_size is not None and tuple(calib.image_size) != (left.shape[1], left.shape[0]):

@@ -219,7 +219,7 @@ def test_reader_errors_name_the_file(tmp_path):
     # an image that is there but unreadable: named when loaded
     (folder / "left" / "frame_0001.png").write_bytes(b"not a png at all")
     rec = D.find_records(folder).records[1]
-    with pytest.raises(PhenoError, match="frame_0001.png.*cannot decode"):
+    with pytest.raises(PhenoError, match="frame_0001.png: cannot read image"):
         rec.load()
 
 
@@ -675,6 +675,10 @@ def test_cvat_export_layout_and_crowd_masks(tmp_path):
     (lambda a, im: a.update(bbox=[float("nan"), 1, 2, 3]), "bbox is not finite"),
     (lambda a, im: a.update(segmentation={"size": [H, W], "counts": "abc"}), "do not describe a"),
     (lambda a, im: im.update(width=None), "width and height must be whole numbers"),
+    (lambda a, im: im.update(width=-5), "width and height must be whole numbers >= 0"),
+    (lambda a, im: a.update(segmentation=[[1, 2, 3, 4]]), "at least 3 points"),                 # two points
+    (lambda a, im: a.update(segmentation=[[1, 2], [3, 4], [5, 6]]), "at least 3 points"),       # [x, y] pairs
+    (lambda a, im: a.update(segmentation=[{"size": [H, W], "counts": "abc"}]), "list of RLE masks"),
 ])
 def test_malformed_coco_annotations_are_one_line_errors(tmp_path, edit, expected):
     data = write_coco_folder(tmp_path / "scene", 1)
@@ -729,6 +733,8 @@ def test_segmenter_without_outlined_validation_objects_validates_on_training_sni
     (dict(weight_decay=-1.0), "weight decay must be >= 0"),
     (dict(config=[1, 2]), "--config must be a mapping"),
     (dict(device="mps"), "unknown device 'mps'"),
+    (dict(seed=-1), "seed must be >= 0"),
+    (dict(workers=-1), "workers must be >= 0"),
 ])
 def test_bad_training_settings_fail_before_training(tmp_path, stand_ins, kwargs, expected):
     data = write_coco_folder(tmp_path / "scene", 2)
@@ -773,3 +779,120 @@ def test_a_bad_image_found_by_a_loader_worker_is_a_one_line_error(tmp_path, stan
         T.train_detector(data, tmp_path / "d.pt", epochs=1, batch_size=3, val_fraction=0, device="cpu",
                          progress=False, workers=1, log=lambda m: None)
     assert "frame_0001.png" in str(exc.value) and "Traceback" not in str(exc.value)
+
+
+def test_coco_image_ids_must_be_unique_and_a_zero_size_is_unknown(tmp_path):
+    data = write_coco_folder(tmp_path / "scene", 2)
+    path = data / "truth" / "coco.json"
+    coco = json.loads(path.read_text())
+    coco["images"][1]["id"] = coco["images"][0]["id"]
+    path.write_text(json.dumps(coco))
+    with pytest.raises(PhenoError, match="lists image id 1 twice") as exc:
+        D.find_records(data)
+    assert exc.value.path == path
+    coco = json.loads(path.read_text())
+    coco["images"][1]["id"] = 2
+    for im in coco["images"]:
+        im["width"] = im["height"] = 0          # what some exporters write for "not known"
+    path.write_text(json.dumps(coco))
+    ds = D.find_records(data)
+    assert [len(r.shapes) for r in ds.records] == [1, 2] and not any("outside" in n for n in ds.notes)
+    np.testing.assert_array_equal(ds.records[1].load()["boxes"], [[60, 20, 72, 90], [100, 5, 108, 60]])
+
+
+def test_unlabelled_coco_images_are_named_in_a_note(tmp_path):
+    data = write_coco_folder(tmp_path / "scene", 2)
+    coco = json.loads((data / "truth" / "coco.json").read_text())
+    write_png(data / "left" / "later.png", stalk_image([(20, 10, 30, 80)]))   # a stalk nobody labelled yet
+    coco["images"].append({"id": 7, "file_name": "left/later.png", "width": W, "height": H})
+    (data / "truth" / "coco.json").write_text(json.dumps(coco))
+    notes = D.find_records(data).notes
+    assert any("1 of its 3 image(s) have no annotation" in n and "background" in n for n in notes)
+    assert not any("no annotation" in n for n in D.find_records(write_coco_folder(tmp_path / "b", 2)).notes)
+
+
+def test_labelme_with_a_malformed_size_is_a_one_line_error(tmp_path):
+    write_png(tmp_path / "lm" / "p.png", stalk_image([(20, 10, 30, 80)]))
+    (tmp_path / "lm" / "p.json").write_text(json.dumps({
+        "imagePath": "p.png", "imageHeight": "96px", "imageWidth": W,
+        "shapes": [{"label": "stalk", "shape_type": "rectangle", "points": [[20, 10], [30, 80]]}]}))
+    with pytest.raises(PhenoError, match="imageWidth and imageHeight must be whole numbers") as exc:
+        D.find_records(tmp_path / "lm")
+    assert exc.value.path == tmp_path / "lm" / "p.json"
+
+
+def test_folders_of_the_same_name_combine_under_their_parents_names(tmp_path):
+    a = write_coco_folder(tmp_path / "site1" / "seed_1", 2, seed=0)
+    b = write_coco_folder(tmp_path / "site2" / "seed_1", 3, seed=5)
+    c = write_coco_folder(tmp_path / "site2" / "seed_2", 1, seed=9)
+    ds = D.find_records([a, b, c])
+    names = [r.name for r in ds.records]
+    assert len(set(names)) == 6
+    assert names[0] == "site1/seed_1/left/frame_0000" and names[2] == "site2/seed_1/left/frame_0000"
+    assert names[-1] == "seed_2/left/frame_0000"       # a name no other folder has stays short
+    with pytest.raises(PhenoError, match="too"):      # one folder given twice: its images twice
+        D.find_records([a, a])
+
+
+def test_masks_in_a_second_colour_are_refused_when_the_colour_was_guessed(tmp_path):
+    img = stalk_image([(10, 5, 20, 90)])
+    for name, colour in (("a", (128, 0, 0)), ("b", (0, 0, 255))):
+        mask = np.zeros((H, W, 3), np.uint8)
+        mask[5:90, 10:20] = colour
+        write_png(tmp_path / "t" / "images" / f"{name}.png", img)
+        write_png(tmp_path / "t" / "masks" / f"{name}.png", mask)
+    recs = D.find_records(tmp_path / "t").records
+    assert len(recs[0].load()["boxes"]) == 1
+    with pytest.raises(PhenoError, match="colour 0,0,255 besides the 128,0,0 of a.png") as exc:
+        recs[1].load()
+    assert exc.value.path == tmp_path / "t" / "masks" / "b.png"
+    # with --colour the other mask simply has no object of it
+    assert len(D.find_records(tmp_path / "t", colour="128,0,0").records[1].load()["boxes"]) == 0
+
+
+def test_sixteen_bit_masks_and_images_read_as_the_pipeline_reads_them(tmp_path):
+    from phenocli.runner import read_image as pipeline_read
+    img16 = (stalk_image([(10, 5, 20, 90)]).astype(np.uint16) * 16)      # a 12-bit camera's frame
+    (tmp_path / "t" / "images").mkdir(parents=True)
+    (tmp_path / "t" / "masks").mkdir(parents=True)
+    assert cv2.imwrite(str(tmp_path / "t" / "images" / "a.png"), img16[..., ::-1])
+    ids = np.zeros((H, W), np.uint16)
+    ids[5:90, 10:20] = 1                                               # an instance id, not a grey level
+    assert cv2.imwrite(str(tmp_path / "t" / "masks" / "a.png"), ids)
+    s = D.find_records(tmp_path / "t").records[0].load()
+    np.testing.assert_array_equal(s["boxes"], [[10, 5, 20, 90]])
+    np.testing.assert_array_equal(s["image"], pipeline_read(tmp_path / "t" / "images" / "a.png")[..., ::-1])
+    assert tuple(s["image"][40, 15]) == (200, 180, 120)               # 12 bits back to the 8 it was
+
+
+def _with_exif_orientation(jpeg: bytes, orientation: int) -> bytes:
+    """The JPEG with an EXIF APP1 segment holding only the orientation tag (0x0112)."""
+    import struct
+    tiff = b"MM\x00\x2a\x00\x00\x00\x08" + b"\x00\x01" + struct.pack(">HHIHH", 0x0112, 3, 1, orientation, 0) + b"\x00" * 4
+    body = b"Exif\x00\x00" + tiff
+    return jpeg[:2] + b"\xff\xe1" + struct.pack(">H", len(body) + 2) + body + jpeg[2:]
+
+
+def test_pixels_are_read_as_stored_and_an_exif_turn_is_named(tmp_path):
+    data = write_coco_folder(tmp_path / "scene", 1)
+    img = stalk_image([(20, 10, 30, 80)])
+    ok, enc = cv2.imencode(".jpg", img[..., ::-1])
+    (data / "left" / "frame_0000.jpg").write_bytes(_with_exif_orientation(enc.tobytes(), 6))   # 90°
+    coco = json.loads((data / "truth" / "coco.json").read_text())
+    coco["images"][0]["file_name"] = "left/frame_0000.jpg"
+    (data / "truth" / "coco.json").write_text(json.dumps(coco))
+    s = D.find_records(data).records[0].load()
+    assert s["image"].shape == (H, W, 3)         # as stored, as the pipeline reads its frames
+    coco["images"][0].update(width=H, height=W)  # labelled on the turned view
+    (data / "truth" / "coco.json").write_text(json.dumps(coco))
+    with pytest.raises(PhenoError, match="EXIF orientation turns it"):
+        D.find_records(data).records[0].load()
+
+
+def test_label_does_not_apply_to_mask_pngs(tmp_path):
+    mask = np.zeros((H, W, 3), np.uint8)
+    mask[5:90, 10:20] = (128, 0, 0)
+    write_png(tmp_path / "t" / "images" / "a.png", stalk_image([(10, 5, 20, 90)]))
+    write_png(tmp_path / "t" / "masks" / "a.png", mask)
+    with pytest.raises(PhenoError, match="mask PNGs have no labels.*--colour"):
+        D.find_records(tmp_path / "t", label="trunk")

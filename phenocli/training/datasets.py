@@ -46,6 +46,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from .. import imagefiles
 from ..detections import Detection, _check_rle, _number
 from ..errors import PhenoError
 from ..models.lean import LABEL_OF_LEAN, UPRIGHT, lean_of_mask
@@ -60,29 +61,54 @@ DEFAULT_MERGE_GAP = 0    # px: mask pieces this close are one object (0: every c
 # pixels
 
 def read_image(path: str | Path) -> np.ndarray:
-    """An image file as uint8 RGB H×W×3 (grey, 16-bit and RGBA are converted). PhenoError if unreadable."""
+    """An image file as uint8 RGB H×W×3, read as the pipeline reads its frames
+    (:func:`phenocli.imagefiles.read_image`: pixels as stored, without EXIF rotation; 16-bit scaled
+    by the bits used; grey and RGBA converted). PhenoError if missing or unreadable."""
     path = Path(path)
     if not path.is_file():
         raise PhenoError(path, "image does not exist")
     try:
-        buf = np.fromfile(path, np.uint8)
-    except OSError as exc:
-        raise PhenoError(path, f"cannot read image: {exc.strerror or exc}") from None
-    img = cv2.imdecode(buf, cv2.IMREAD_COLOR) if buf.size else None
-    if img is None:
-        raise PhenoError(path, "cannot decode image (empty, truncated or not an image)")
+        img = imagefiles.read_image(path)
+    except PhenoError as exc:       # a FrameError there; here it stops the training
+        raise PhenoError(path, exc.problem) from None
     return np.ascontiguousarray(img[..., ::-1])
+
+
+def read_mask(path: str | Path) -> np.ndarray:
+    """A mask PNG as uint8 RGB H×W×3. Palette and grey masks come out as RGB; a 16-bit mask (label or
+    instance ids) as white wherever it is not 0, since its values are ids, not intensities."""
+    path = Path(path)
+    if not path.is_file():
+        raise PhenoError(path, "mask does not exist")
+    try:
+        raw = imagefiles.read_raw(path)
+    except PhenoError as exc:
+        raise PhenoError(path, exc.problem) from None
+    if raw.dtype == np.uint16:
+        fg = raw.any(axis=2) if raw.ndim == 3 else raw > 0
+        return np.repeat((fg * 255).astype(np.uint8)[..., None], 3, axis=2)
+    return np.ascontiguousarray(imagefiles.to_bgr8(raw, 8)[..., ::-1])
+
+
+def _exif_turned(path: Path, size: tuple[int, int]) -> bool:
+    """Whether the image's EXIF orientation turns it to ``size`` (H, W): OpenCV applies it when asked."""
+    try:
+        shown = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE)
+    except cv2.error:
+        return False
+    return shown is not None and tuple(shown.shape[:2]) == tuple(size)
 
 
 def _decode_b64_image(data: str, where: Path) -> np.ndarray:
     try:
         buf = np.frombuffer(base64.b64decode(data), np.uint8)
-        img = cv2.imdecode(buf, cv2.IMREAD_COLOR)
+        img = cv2.imdecode(buf, cv2.IMREAD_UNCHANGED)
     except Exception:
         img = None
-    if img is None:
+    if img is None or img.dtype not in (np.uint8, np.uint16):
         raise PhenoError(where, "its embedded imageData cannot be decoded")
-    return np.ascontiguousarray(img[..., ::-1])
+    bits = imagefiles.bit_depth(img) if img.dtype == np.uint16 else 8
+    return np.ascontiguousarray(imagefiles.to_bgr8(img, bits)[..., ::-1])
 
 
 def instance_mask(det: Detection, height: int, width: int) -> np.ndarray:
@@ -163,6 +189,7 @@ class Record:
     tolerance: int = 0
     min_area: int = DEFAULT_MIN_AREA
     merge_gap: int = DEFAULT_MERGE_GAP
+    colour_found_in: Path | None = None          # masks: the mask the colour was read from (no --colour)
 
     def read_pixels(self) -> np.ndarray:
         if self.fmt == "labelme" and not self.image_path.is_file() and self.image_data:
@@ -174,8 +201,12 @@ class Record:
         image = self.read_pixels()
         h, w = image.shape[:2]
         if self.size is not None and tuple(self.size) != (h, w):
+            hint = ""
+            if self.image_path.is_file() and _exif_turned(self.image_path, self.size):
+                hint = (" as stored; its EXIF orientation turns it, but phenocli reads pixels as stored, as "
+                        "cameras write them: save the image turned, without the orientation tag")
             raise PhenoError(self.source, f"says image '{self.image_path.name}' is {self.size[1]}×{self.size[0]} "
-                                          f"but the file is {w}×{h}")
+                                          f"but the file is {w}×{h}{hint}")
         if self.fmt == "masks":
             sample = self._load_mask_png(image)
             if not masks:
@@ -200,12 +231,18 @@ class Record:
 
     def _load_mask_png(self, image: np.ndarray) -> dict:
         h, w = image.shape[:2]
-        raw = read_image(self.source)        # palette and grey masks come out as RGB too
+        raw = read_mask(self.source)
         if raw.shape[:2] != (h, w):
             raise PhenoError(self.source, f"mask is {raw.shape[1]}×{raw.shape[0]} but its image "
                                           f"'{self.image_path.name}' is {w}×{h}")
         colour = self.colour if self.colour is not None else _single_colour(raw, self.source)
         fg = (np.abs(raw.astype(np.int16) - np.array(colour, np.int16)) <= self.tolerance).all(axis=2)
+        if self.colour_found_in is not None and (raw.any(axis=2) & ~fg).any():
+            # the colour was read from one mask: a mask marked in another is not "no object"
+            other = tuple(int(v) for v in raw[raw.any(axis=2) & ~fg][0])
+            raise PhenoError(self.source, f"mask has colour {','.join(map(str, other))} besides the "
+                                          f"{','.join(map(str, colour))} of {self.colour_found_in.name}: say which "
+                                          "one marks the object with --colour R,G,B")
         masks = components(fg, self.min_area, self.merge_gap)
         return make_sample(self.name, image, masks_to_boxes(masks), masks, np.ones(len(masks), bool))
 
@@ -302,6 +339,9 @@ def _coco_records(path: Path, data: dict, root: Path, label: str | None, notes: 
     for im in images:
         if not isinstance(im, dict) or "id" not in im or "file_name" not in im:
             raise PhenoError(path, "an image entry lacks 'id' or 'file_name'")
+        if im["id"] in by_id:
+            raise PhenoError(path, f"lists image id {im['id']!r} twice ({by_id[im['id']]['file_name']!r} and "
+                                   f"{im['file_name']!r}): an annotation could not say which it belongs to")
         by_id[im["id"]] = im
     # where are the images? file_name is relative to the data folder; CVAT puts them in images/ and
     # Datumaro (CVAT's COCO export) in images/SUBSET/ beside annotations/instances_SUBSET.json
@@ -319,10 +359,14 @@ def _coco_records(path: Path, data: dict, root: Path, label: str | None, notes: 
     for i, im in by_id.items():
         if "height" in im and "width" in im:
             try:
-                sizes[i] = (int(im["height"]), int(im["width"]))
+                size = (int(im["height"]), int(im["width"]))
             except (TypeError, ValueError):
-                raise PhenoError(path, f"image {im['id']!r}: width and height must be whole numbers, got "
-                                       f"{im['width']!r} × {im['height']!r}") from None
+                size = (-1, -1)
+            if min(size) < 0:
+                raise PhenoError(path, f"image {im['id']!r}: width and height must be whole numbers >= 0, got "
+                                       f"{im['width']!r} × {im['height']!r}")
+            if min(size) > 0:   # 0 × 0 is what some exporters write for "not known", as LabelMe's 0
+                sizes[i] = size
     shapes: dict = {i: [] for i in by_id}
     crowd = empty = outside = 0
     for k, ann in enumerate(data["annotations"]):
@@ -350,8 +394,14 @@ def _coco_records(path: Path, data: dict, root: Path, label: str | None, notes: 
         seg = ann.get("segmentation")
         polys = rle = None
         if isinstance(seg, list) and seg:
+            if any(isinstance(p, dict) for p in seg):
+                raise PhenoError(path, f"annotation {ann_id}: its segmentation is a list of RLE masks; give one "
+                                       "RLE dict ({{'size', 'counts'}}) or polygons")
             if not all(isinstance(p, list) and len(p) % 2 == 0 for p in seg):
                 raise PhenoError(path, f"annotation {ann_id}: each polygon needs an even number of coordinates")
+            if not all(len(p) >= 6 and not any(isinstance(v, list) for v in p) for p in seg):
+                raise PhenoError(path, f"annotation {ann_id}: each polygon needs at least 3 points, as a flat "
+                                       "list x1, y1, x2, y2, x3, y3, …")
             polys = [[_number(v, "segmentation", path, ann_id) for v in p] for p in seg]
         elif isinstance(seg, dict) and "counts" in seg:
             _check_rle(seg, path, ann_id)
@@ -369,6 +419,11 @@ def _coco_records(path: Path, data: dict, root: Path, label: str | None, notes: 
         notes.append(f"{path}: {empty} annotation(s) with a bbox of zero width or height skipped")
     if outside:
         notes.append(f"{path}: {outside} annotation(s) whose bbox lies wholly outside its image skipped")
+    bare = sum(not v for v in shapes.values())
+    if bare:
+        # CVAT and others list every frame of a task: an unlabelled one trains as "no object here"
+        notes.append(f"{path}: {bare} of its {len(shapes)} image(s) have no annotation{'' if label is None else f' of {label!r}'}"
+                     " and train as showing none (background); leave out any that were simply not labelled")
     out = []
     for i, im in by_id.items():
         fn = str(im["file_name"]).replace("\\", "/")
@@ -426,7 +481,13 @@ def _labelme_record(path: Path, data: dict, root: Path, label: str | None, notes
         shapes.append((Detection(k, float(x1), float(y1), float(x2), float(y2), 1.0, polys or None), bool(polys)))
     size = None
     if data.get("imageHeight") and data.get("imageWidth"):
-        size = (int(data["imageHeight"]), int(data["imageWidth"]))
+        try:
+            size = (int(data["imageHeight"]), int(data["imageWidth"]))
+        except (TypeError, ValueError):
+            size = (-1, -1)
+        if min(size) < 0:
+            raise PhenoError(path, f"imageWidth and imageHeight must be whole numbers >= 0, got "
+                                   f"{data['imageWidth']!r} × {data['imageHeight']!r}")
     return Record(_name(root, ip, path.stem), ip, path, "labelme", shapes, size,
                   image_data=data.get("imageData") if not ip.is_file() else None)
 
@@ -456,10 +517,11 @@ def _mask_records(images: Path, masks: Path, root: Path, colour, tolerance, min_
             by_stem.setdefault(p.stem, p)
     mask_files = [m for m in sorted(masks.iterdir())
                   if m.is_file() and not m.name.startswith(".") and m.suffix.lower() in IMAGE_EXTS]
+    found_in = None
     for m in mask_files[:20] if colour is None else []:   # find it (or refuse to guess) now, not mid-training
-        raw = read_image(m)
+        raw = read_mask(m)
         if raw.any():
-            colour = _single_colour(raw, m)
+            colour, found_in = _single_colour(raw, m), m
             break
     out = []
     used = set()
@@ -469,7 +531,7 @@ def _mask_records(images: Path, masks: Path, root: Path, colour, tolerance, min_
             raise PhenoError(m, f"mask has no image {images.name}/{m.stem}.jpg|png in {images}")
         used.add(m.stem)
         out.append(Record(_name(root, ip, m.stem), ip, m, "masks", colour=colour, tolerance=tolerance,
-                          min_area=min_area, merge_gap=merge_gap))
+                          min_area=min_area, merge_gap=merge_gap, colour_found_in=found_in))
     unlabelled = len(set(by_stem) - used)
     if unlabelled:
         notes.append(f"{images}: {unlabelled} image(s) without a mask skipped")
@@ -544,9 +606,9 @@ def find_records(data: str | Path | list, *, label: str | None = None, colour=No
         if not parts:
             raise PhenoError(None, "no data folder given")
         if len(parts) > 1:   # names are relative to each part's folder: say which folder
-            for p in parts:
+            for p, prefix in zip(parts, _distinct_prefixes([p.root for p in parts])):
                 for r in p.records:
-                    r.name = f"{p.root.name}/{r.name}"
+                    r.name = f"{prefix}/{r.name}"
         ds = DataSet(parts[0].root, [r for p in parts for r in p.records],
                      [s for p in parts for s in p.sources], [n for p in parts for n in p.notes])
         _check_unique(ds.records)
@@ -586,12 +648,29 @@ def find_records(data: str | Path | list, *, label: str | None = None, colour=No
     records = [r for _, _, recs in found for r in recs]
     if not records:
         raise PhenoError(found[0][0], "holds no images")
+    if label is not None and all(r.fmt == "masks" for r in records):
+        raise PhenoError(found[0][0], f"mask PNGs have no labels for --label {label!r}: they mark the object by "
+                                      "its colour (--colour R,G,B)")
     if label is not None and not any(r.shapes for r in records if r.fmt != "masks"):
         raise PhenoError(found[0][0], f"no object is labelled '{label}'")
     _check_unique(records)
     sources = [{"path": str(p), "format": f, "images": len(recs),
                 "objects": None if f == "mask PNGs" else sum(len(r.shapes) for r in recs)} for p, f, recs in found]
     return DataSet(root, records, sources, notes)
+
+
+def _distinct_prefixes(roots: list[Path]) -> list[str]:
+    """Each folder's name, with as many of its parent folders as it takes to tell it from the others
+    (site1/seed_1 and site2/seed_1 are not both 'seed_1'). A folder given twice keeps one name, and
+    its images are then refused as listed twice."""
+    full = [r.resolve().parts for r in roots]
+    out = []
+    for i, parts in enumerate(full):
+        k = 1
+        while k < len(parts) and any(o != parts and o[-k:] == parts[-k:] for o in full):
+            k += 1
+        out.append("/".join(parts[-k:]))
+    return out
 
 
 def _check_unique(records: list[Record]) -> None:

@@ -283,6 +283,10 @@ def _train(kind: str, data, out, *, epochs, batch_size, lr, device, resume, val_
         raise PhenoError(None, f"optimizer must be sgd or adamw, got {settings['optimizer']!r}")
     if not settings["lr"] > 0:
         raise PhenoError(None, f"lr must be > 0, got {settings['lr']!r}")
+    if settings["seed"] < 0:
+        raise PhenoError(None, f"seed must be >= 0, got {settings['seed']}")
+    if workers is not None and int(workers) < 0:
+        raise PhenoError(None, f"workers must be >= 0 (0: load data in the training process), got {workers}")
 
     # data
     ds = find_records(data, label=settings["label"], colour=settings["colour"], tolerance=settings["tolerance"],
@@ -356,6 +360,10 @@ def _train(kind: str, data, out, *, epochs, batch_size, lr, device, resume, val_
         aug_field = FieldAugment(p_scale=0.0) if settings["augment"] else None
         scales = MultiScale(model, FieldAugment.scale_range) if settings["augment"] else None
         lean = bool((model_cfg or {}).get("lean_classes", False))
+        if lean and not any(has for r in train_recs for _, has in r.shapes) and \
+                not any(r.fmt == "masks" for r in train_recs):
+            log("note: lean classes are read from outlines, and these labels are boxes only: "
+                "every stalk trains as upright")
         train_ds = DetectionDataset(train_recs, aug_field, settings["seed"], lean=lean)
         collate = detection_collate
         loss_fn, select, show = None, "ap50", ("precision", "recall", "f1", "ap50")

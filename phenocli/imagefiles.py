@@ -1,0 +1,60 @@
+"""Image files as the pipeline sees them: pixels as stored (no EXIF rotation), 16-bit scaled by the
+bits the camera used, truncated JPEGs refused. Training reads its images the same way, so a model
+learns on the pixels it will later be run on."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from .errors import FrameError
+
+
+def jpeg_is_complete(data: bytes) -> bool:
+    """False for a JPEG cut short: its last scan (SOS, FF DA) has no end-of-image marker (FF D9) after it.
+
+    OpenCV decodes such a file without an error (libjpeg only prints a warning and greys out the
+    rest), so a frame cut short by a full disk or a pulled card would pass for a real one.
+    Entropy-coded data cannot hold FF D9, so any after the last scan is the real end.
+    """
+    return data.rfind(b"\xff\xd9") > data.rfind(b"\xff\xda") >= 0
+
+
+def read_raw(path: Path) -> np.ndarray:
+    """The image's pixels as stored (8- or 16-bit, 1, 3 or 4 channels); FrameError when unreadable."""
+    try:
+        data = Path(path).read_bytes()
+    except OSError as e:
+        raise FrameError(path, f"cannot read image: {e.strerror or e}") from None
+    if data[:2] == b"\xff\xd8" and not jpeg_is_complete(data):
+        raise FrameError(path, "truncated JPEG (no end-of-image marker after its last scan)")
+    img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED) if data else None
+    if img is None:
+        raise FrameError(path, "cannot read image (missing, truncated or not an image)")
+    if img.dtype not in (np.uint8, np.uint16):
+        raise FrameError(path, f"unsupported pixel type {img.dtype} (expected 8- or 16-bit)")
+    return img
+
+
+def bit_depth(*images: np.ndarray) -> int:
+    """Bits used by 16-bit images (10–16: the largest value over all of them), at least 8."""
+    top = max(int(im.max()) for im in images)
+    return max(8, int(np.ceil(np.log2(top + 1))))
+
+
+def to_bgr8(img: np.ndarray, bits: int) -> np.ndarray:
+    if img.dtype == np.uint16:
+        img = (img >> (bits - 8)).astype(np.uint8) if bits > 8 else img.astype(np.uint8)
+    if img.ndim == 2:
+        img = cv2.cvtColor(img, cv2.COLOR_GRAY2BGR)
+    elif img.shape[2] == 4:
+        img = cv2.cvtColor(img, cv2.COLOR_BGRA2BGR)
+    return img
+
+
+def read_image(path: Path) -> np.ndarray:
+    """An image as 8-bit BGR. 16-bit images (10–16 bits used) are scaled by their bit depth, not cut."""
+    img = read_raw(path)
+    return to_bgr8(img, bit_depth(img) if img.dtype == np.uint16 else 8)
