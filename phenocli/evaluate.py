@@ -145,6 +145,12 @@ def width_summary(errors: pd.DataFrame) -> dict:
             "bias_mm": float(e.mean()) if len(e) else math.nan}
 
 
+def _read_names_csv(path: Path, key: str) -> pd.DataFrame:
+    """A run's table keyed by names (frame, plot_id): a frame named "NA" or "null" is a name, not a gap;
+    only empty cells are missing, as the run writes them."""
+    return pd.read_csv(path, dtype={key: str}, keep_default_na=False, na_values=[""])
+
+
 def count_errors(plots: pd.DataFrame, truth_row: pd.DataFrame, frames: pd.DataFrame | None = None) -> pd.DataFrame:
     """Per plot: measured and true stalks, both per metre of the row the frames saw, and the relative error (%).
 
@@ -257,7 +263,7 @@ def evaluate_run(run_dir: Path, truth_coco: Path, row_csv: Path | None, out: Pat
     from .atomic import atomic_write_bytes, check_out_folder
     from .errors import PhenoError
     from .plots import histogram, paired_bars, scatter_vs_truth
-    from .reports import atomic_write_csv
+    from .reports import atomic_write_csv, read_stalks_csv
 
     from . import __version__
     from .reports import atomic_write_json, sha256_file
@@ -286,13 +292,13 @@ def evaluate_run(run_dir: Path, truth_coco: Path, row_csv: Path | None, out: Pat
     if (run_dir / "detections.json").exists():
         pred = load_coco_detections(run_dir / "detections.json")
     else:
-        s = pd.read_csv(stalks_path, dtype={"frame": str})
+        s = read_stalks_csv(stalks_path)
         frames_csv = run_dir / "frames.csv"
         if frames_csv.exists():
-            done = list(pd.read_csv(frames_csv, dtype={"frame": str})["frame"])
+            done = list(_read_names_csv(frames_csv, "frame")["frame"])
         else:   # the per-frame tables: a frame with no stalk found is scored too (its misses count)
             failures = run_dir / "failures.csv"
-            failed = set(pd.read_csv(failures, dtype={"frame": str})["frame"]) if failures.exists() else set()
+            failed = set(_read_names_csv(failures, "frame")["frame"]) if failures.exists() else set()
             done = sorted({p.stem for p in (run_dir / "stalks").glob("*.csv")} - failed) or list(s["frame"])
         pred = {name: [] for name in done}
         for r in s.itertuples(index=False):
@@ -313,7 +319,7 @@ def evaluate_run(run_dir: Path, truth_coco: Path, row_csv: Path | None, out: Pat
     if stalks_path.exists():
         tb = truth_boxes(truth_coco, data)
         tb = tb[tb["frame"].isin(list(pred))]
-        errs = width_errors(pd.read_csv(stalks_path, dtype={"frame": str}), tb)
+        errs = width_errors(read_stalks_csv(stalks_path), tb)
         ok = errs[errs["status"] == "ok"]
         summ = width_summary(ok)
         rows += [("width_mae", summ["mae_mm"], "mm"), ("width_rmse", summ["rmse_mm"], "mm"),
@@ -330,8 +336,8 @@ def evaluate_run(run_dir: Path, truth_coco: Path, row_csv: Path | None, out: Pat
         notes.append("no count figures: the run has no plots.csv (run count or width with frames.csv)")
     if truth_row is not None and (run_dir / "plots.csv").exists():
         frames_csv = run_dir / "frames.csv"
-        frames = pd.read_csv(frames_csv, dtype={"frame": str}) if frames_csv.exists() else None
-        ce = count_errors(pd.read_csv(run_dir / "plots.csv", dtype={"plot_id": str}), truth_row, frames)
+        frames = _read_names_csv(frames_csv, "frame") if frames_csv.exists() else None
+        ce = count_errors(_read_names_csv(run_dir / "plots.csv", "plot_id"), truth_row, frames)
         files["plots.csv"] = ce
         gaps = ce["true_stalks"].isna() & (ce["length_m"] > 0)
         if frames is None and gaps.any():

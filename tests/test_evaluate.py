@@ -283,3 +283,11 @@ def test_a_frame_where_a_width_only_run_found_nothing_counts_its_misses(tmp_path
     assert not (tmp_path / "out" / "frames.csv").exists() and not (tmp_path / "out" / "detections.json").exists()
     got = dict(zip(*evaluate_run(tmp_path / "out", coco, None, tmp_path / "eval")[["metric", "value"]].to_numpy().T))
     assert got["det_n_frames"] == 3 and got["det_fn"] == 1 and got["det_recall"] == pytest.approx(2 / 3)
+
+
+def test_frames_named_like_missing_values_stay_names(tmp_path):
+    from phenocli.evaluate import _read_names_csv
+    (tmp_path / "frames.csv").write_text("frame,position_m,n_stalks\nNA,0.0,3\nnull,,4\nnan,0.5,\n")
+    t = _read_names_csv(tmp_path / "frames.csv", "frame")
+    assert list(t["frame"]) == ["NA", "null", "nan"]
+    assert math.isnan(t["position_m"][1]) and math.isnan(t["n_stalks"][2]) and t["n_stalks"][0] == 3
