@@ -567,3 +567,149 @@ def test_images_of_rectified_topics_are_not_rectified_again(tmp_path):
     assert cal.fx == pytest.approx(480.0) and cal.baseline_m == pytest.approx(0.1)
     left, _ = cal.rectify(img, img)
     assert np.array_equal(left, img)
+
+
+# --------------------------------------------------------------------------------------------
+# what field recordings do: bad side-channel messages, tf chains, transports, split files
+
+class _RawOut:
+    """A bag writer that can also write a message's bytes as given (a message cut short)."""
+
+    def __init__(self, path: Path, storage: str):
+        from phenocli.bags import writer as wr
+        self.wr, self.out = wr, wr._Out(path, storage)
+        self.T = self.out.ts.types
+
+    def write_raw(self, topic, msgtype, data, stamp):
+        if topic not in self.out.conns:
+            self.out.conns[topic] = self.out.w.add_connection(topic, msgtype, typestore=self.out.ts)
+        self.out.w.write(self.out.conns[topic], int(stamp), data)
+
+    def pair(self, i, stamp, prefix="/stereo/{}/image_rect_color"):
+        img = np.full((H, W, 3), 20 * i, np.uint8)
+        img[:, i::7] = 200
+        for side in ("left", "right"):
+            self.out.write(prefix.format(side), self.wr.image_message(self.out, img, "bgr8", stamp, side), stamp)
+
+    def infos(self, stamp):
+        cl, cr = cameras()
+        for side, c in (("left", cl), ("right", cr)):
+            self.out.write(f"/stereo/{side}/camera_info", self.wr.camera_info_message(self.out, c, stamp, side), stamp)
+
+
+def test_a_corrupt_odometry_message_is_skipped_with_a_note(tmp_path):
+    b = _RawOut(tmp_path / "drive.bag", "ros1")
+    b.infos(T0)
+    for i in range(6):
+        t = T0 + i * 100_000_000
+        m = b.wr.odometry_message(b.out, t, 0.1 * i, 0.0)
+        if i == 3:   # cut short on the wire
+            b.write_raw("/odom", m.__msgtype__, b.out.ts.serialize_ros1(m, m.__msgtype__)[:20], t)
+        else:
+            b.out.write("/odom", m, t)
+        b.pair(i, t)
+    b.out.close()
+    res = extract(tmp_path / "drive.bag", tmp_path / "out", ExtractOptions())
+    assert res.frames == 6 and res.position_source == "odometry"
+    assert any("1 message(s) on /odom could not be decoded" in n for n in res.notes)
+    table = pd.read_csv(tmp_path / "out" / "frames.csv")
+    assert np.allclose(table["position_m"], [0.0, 0.1, 0.2, 0.3, 0.4, 0.5], atol=1e-6)   # through the gap
+
+
+def test_base_frame_reached_through_base_footprint(tmp_path):
+    b = _RawOut(tmp_path / "tf", "mcap")
+    T = b.T
+
+    def edge(t, parent, child, x):
+        return T["geometry_msgs/msg/TransformStamped"](
+            header=b.out.header(t, parent), child_frame_id=child,
+            transform=T["geometry_msgs/msg/Transform"](translation=T["geometry_msgs/msg/Vector3"](x=x, y=0.0, z=0.0),
+                                                       rotation=T["geometry_msgs/msg/Quaternion"](x=0.0, y=0.0, z=0.0, w=1.0)))
+    b.infos(T0)
+    for i in range(5):
+        t = T0 + i * 100_000_000
+        b.out.write("/tf", T["tf2_msgs/msg/TFMessage"](
+            transforms=[edge(t, "odom", "base_footprint", 0.1 * i), edge(t, "base_footprint", "base_link", 0.5)]), t)
+        b.pair(i, t)
+    b.out.close()
+    for frame in (None, "base_link"):      # base_link is the default: naming it changes nothing
+        out = tmp_path / f"out_{frame}"
+        res = extract(tmp_path / "tf", out, ExtractOptions(position="tf", base_frame=frame))
+        assert res.frames == 5
+        assert np.allclose(pd.read_csv(out / "frames.csv")["position_m"], [0.0, 0.1, 0.2, 0.3, 0.4], atol=1e-6)
+    with pytest.raises(PhenoError, match="no usable tf data \\(.*"):      # and says why when it cannot
+        extract(tmp_path / "tf", tmp_path / "out_x", ExtractOptions(position="tf", base_frame="gripper"))
+
+
+def test_transport_subtopics_of_rectified_images_are_rectified():
+    from phenocli.bags.extract import _is_rectified_topic
+    assert _is_rectified_topic("/stereo/left/image_rect_color/compressed")
+    assert _is_rectified_topic("/stereo/left/image_rect/zstd")
+    assert not _is_rectified_topic("/stereo/left/image_raw/compressed")
+    assert not _is_rectified_topic("/stereo/left/compressed")
+
+
+def test_topics_abbreviated_l_and_r_pair_with_each_other(tmp_path):
+    from phenocli.bags.topics import _partner
+    assert _partner("/cam_l/image_raw") == "/cam_r/image_raw" and _partner("/stereo/l/image") == "/stereo/r/image"
+    assert _partner("/camera/image_l") == "/camera/image_l"      # a last part is a name, not a side
+    items = [(f"/cam_{s[0]}/image_raw", "image", np.full((H, W, 3), 40 * i, np.uint8), T0 + i * 10**8)
+             for i in range(3) for s in ("left", "right")]
+    res = extract(_write(tmp_path / "lr2", "mcap", items), tmp_path / "out", ExtractOptions(position="none",
+                                                                                           calib=None))
+    assert (res.left_topic, res.right_topic) == ("/cam_l/image_raw", "/cam_r/image_raw") and res.frames == 3
+
+
+def test_advertised_topics_with_no_message_are_not_chosen(tmp_path):
+    b = _RawOut(tmp_path / "empty", "mcap")
+    for side in ("left", "right"):     # advertised by the driver, never published on
+        t = f"/stereo/{side}/image_rect_color"
+        b.out.conns[t] = b.out.w.add_connection(t, "sensor_msgs/msg/Image", typestore=b.out.ts)
+    b.infos(T0)
+    for i in range(4):
+        b.pair(i, T0 + i * 100_000_000, prefix="/stereo/{}/image_raw")
+    b.out.close()
+    res = extract(tmp_path / "empty", tmp_path / "out", ExtractOptions(position="none"))
+    assert res.left_topic == "/stereo/left/image_raw" and res.frames == 4
+
+
+def test_a_split_recording_cut_short_in_its_last_file_keeps_the_files_before(tmp_path):
+    import yaml
+    parts = []
+    for k in range(2):
+        d = tmp_path / f"part{k}"
+        write_stereo_bag(d, frames(4, seed=k, period_ns=100_000_000)[:4] if k == 0 else
+                         [StereoFrame(f.stamp_ns + 400_000_000, f.left, f.right)
+                          for f in frames(4, seed=k, period_ns=100_000_000)], storage="mcap", cameras=cameras())
+        parts.append(d)
+    bag = tmp_path / "split"
+    bag.mkdir()
+    meta = yaml.safe_load((parts[0] / "metadata.yaml").read_text())
+    names = ["split_0.mcap", "split_1.mcap"]
+    for d, n in zip(parts, names):
+        shutil.copy(d / f"{d.name}.mcap", bag / n)
+    info = meta["rosbag2_bagfile_information"]
+    info["relative_file_paths"] = names
+    info["files"] = [dict(info["files"][0], path=n) for n in names]
+    (bag / "metadata.yaml").write_text(yaml.safe_dump(meta))
+    assert extract(bag, tmp_path / "whole", ExtractOptions(position="none")).frames == 8
+    last = bag / names[1]
+    data = last.read_bytes()
+    last.write_bytes(data[: len(data) * 2 // 3])      # the recorder lost power
+    res = extract(bag, tmp_path / "out", ExtractOptions(position="none"))
+    assert 4 <= res.frames < 8 and "split_1.mcap" in res.damage
+    for f in frames(4, seed=0, period_ns=100_000_000):    # the first file's frames, to the pixel
+        assert np.array_equal(read_png(tmp_path / "out" / "left" / f"{frame_name(f.stamp_ns)}.png"), f.left)
+
+
+def test_a_float_compressed_depth_is_refused_not_rounded():
+    import struct
+    from types import SimpleNamespace
+
+    from phenocli.bags.extract import _image_bytes
+    from phenocli.bags.images import ImageDecodeError
+    inv = np.full((4, 4), 1000, np.uint16)
+    payload = struct.pack("<iff", 0, 100.0, -10.0) + cv2.imencode(".png", inv)[1].tobytes()
+    msg = SimpleNamespace(format="32FC1; compressedDepth png", data=np.frombuffer(payload, np.uint8))
+    with pytest.raises(ImageDecodeError, match="float depth image"):
+        _image_bytes(msg, "sensor_msgs/msg/CompressedImage", "png")

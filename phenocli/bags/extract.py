@@ -129,27 +129,50 @@ TF_CHILDREN = ("base_link", "base_footprint", "base")
 TF_PARENTS = ("odom", "map", "world")
 
 
-def _camera_infos(bag: Bag, topics: dict[str, str | None]) -> dict[str, object]:
-    """{'left': msg, 'right': msg}: the first CameraInfo on each topic given."""
+def _camera_infos(bag: Bag, topics: dict[str, str | None], notes: list[str] | None = None) -> dict[str, object]:
+    """{'left': msg, 'right': msg}: the first usable CameraInfo on each topic given (a driver can
+    publish zeros until its calibration is loaded), else the first that decodes, so the caller can
+    say what is wrong with it. A message that does not decode is skipped, with a note."""
     by_topic = {t: side for side, t in topics.items() if t}
     found: dict[str, object] = {}
+    first: dict[str, object] = {}
+    bad = 0
     for m in bag.messages(by_topic):
         side = by_topic[m.topic]
-        if side not in found:
-            found[side] = bag.decode(m)
+        if side in found:
+            continue
+        try:
+            msg = bag.decode(m)
+        except PhenoError:
+            bad += 1
+            continue
+        first.setdefault(side, msg)
+        if _usable_camera_info(msg) is None:
+            found[side] = msg
         if len(found) == len(by_topic):
             break
-    return found
+    if bad and notes is not None:
+        notes.append(f"{bad} CameraInfo message(s) could not be decoded and were skipped")
+    return {**first, **found}
 
 
-def _read_track(bag: Bag, source: str, topic: str, base_frame: str | None):
+def _read_track(bag: Bag, source: str, topic: str, base_frame: str | None, notes: list[str] | None = None):
     """The Track of one position topic, built from compact arrays as messages are decoded (memory:
-    a few numbers per message, not the messages)."""
+    a few numbers per message, not the messages). A message that does not decode is skipped, and its
+    topic added to ``notes`` (once per message)."""
     stamps, a, b, c = [], [], [], []
     tfs = []
     frame = (base_frame or "").lstrip("/")
+    # the edges that can make the robot's path: to the given frame or a usual base (odom ->
+    # base_footprint -> base_link), and between odom, map and world
+    children = (frame,) + TF_CHILDREN if frame else TF_CHILDREN
     for m in bag.messages([topic]):
-        msg = bag.decode(m)
+        try:
+            msg = bag.decode(m)
+        except PhenoError:
+            if notes is not None:
+                notes.append(m.topic)
+            continue
         if source == "navsat":
             stamps.append(_stamp_ns(msg))
             a.append(msg.latitude)
@@ -162,8 +185,7 @@ def _read_track(bag: Bag, source: str, topic: str, base_frame: str | None):
         else:
             for t in msg.transforms:
                 child, parent = t.child_frame_id.lstrip("/"), t.header.frame_id.lstrip("/")
-                # only the edges that can make the robot's path
-                if child in ((frame,) if frame else TF_CHILDREN) or (child in TF_PARENTS and parent in TF_PARENTS):
+                if child in children or (child in TF_PARENTS and parent in TF_PARENTS):
                     tr, q = t.transform.translation, t.transform.rotation
                     tfs.append((_stamp_ns(t), parent, child, tr.x, tr.y, tr.z, q.x, q.y, q.z, q.w))
     if source == "navsat":
@@ -178,21 +200,29 @@ def _track(bag: Bag, opts: ExtractOptions, res: ExtractResult):
     gives two usable samples, each read only when the ones before it failed."""
     info = bag.info
     topics = {"navsat": tp.first_of(info, tp.NAVSAT), "odometry": tp.first_of(info, tp.ODOMETRY),
-              "tf": "/tf" if "/tf" in info.topics else (tp.first_of(info, tp.TF) or tp.first_of(info, tp.TF_OLD))}
+              "tf": "/tf" if info.topics.get("/tf") and info.topics["/tf"].count != 0
+              else (tp.first_of(info, tp.TF) or tp.first_of(info, tp.TF_OLD))}
     order = ["navsat", "odometry", "tf"] if opts.position == "auto" else [opts.position]
     for source in order:
         if not topics[source]:
             continue
+        bad: list[str] = []
         try:
-            track = _read_track(bag, source, topics[source], opts.base_frame)
+            track = _read_track(bag, source, topics[source], opts.base_frame, bad)
         except pos.PositionError as exc:
             res.notes.append(f"{source}: {exc}")
             continue
+        finally:
+            if bad:
+                res.notes.append(f"{source}: {len(bad)} message(s) on {topics[source]} could not be decoded "
+                                 "and were skipped")
         if len(track.stamps_ns) >= 2:
             return track, source
         res.notes.append(f"{source}: fewer than two usable samples")
     if opts.position != "auto":
-        raise PhenoError(bag.path, f"--position {opts.position}: the bag has no usable {opts.position} data")
+        why = [n for n in res.notes if n.startswith(f"{opts.position}: ")]
+        raise PhenoError(bag.path, f"--position {opts.position}: the bag has no usable {opts.position} data"
+                         + (f" ({why[-1][len(opts.position) + 2:]})" if why else ""))
     return None, "none"
 
 
@@ -210,9 +240,16 @@ def _usable_camera_info(msg) -> str | None:
     return None
 
 
+TRANSPORTS = ("compressed", "compresseddepth", "theora", "zstd", "ffmpeg", "h264", "h265", "qoi")
+
+
 def _is_rectified_topic(topic: str) -> bool:
-    """image_rect, image_rect_color, image_rect_mono …: the driver has rectified these already."""
-    return "rect" in topic.rstrip("/").rsplit("/", 1)[-1]
+    """image_rect, image_rect_color, image_rect_mono …: the driver has rectified these already;
+    image_transport's subtopics (``image_rect_color/compressed``) are the image they are under."""
+    parts = [p for p in topic.lower().split("/") if p]
+    while len(parts) > 1 and parts[-1] in TRANSPORTS:
+        parts.pop()
+    return bool(parts) and "rect" in parts[-1]
 
 
 def _write_calibration(bag: Bag, infos: dict, opts: ExtractOptions, out: Path, res: ExtractResult) -> None:
@@ -277,8 +314,12 @@ def _image_bytes(msg, msgtype: str, image_format: str) -> tuple[bytes, str]:
         arr = img_codec.compressed_to_array(msg)        # proves the payload decodes
         fmt = str(msg.format).lower()
         swapped = "compressed" in fmt and fmt.split("compressed", 1)[1].strip().startswith("rgb")
+        if arr.dtype == np.float32:   # compressedDepth 32FC1: metres, which a PNG would round to 8 bits
+            raise img_codec.ImageDecodeError(f"'{msg.format}' holds a float depth image, not a camera image")
         if "compresseddepth" in fmt or arr.dtype != np.uint8 or swapped:   # re-encode what was reordered
             ok, buf = cv2.imencode(".png", arr)
+            if not ok:
+                raise img_codec.ImageDecodeError(f"cannot encode a {arr.dtype} {arr.shape} image as png")
             return buf.tobytes(), ".png"
         data = bytes(np.asarray(msg.data, np.uint8))
         return data, ".png" if data[:4] == b"\x89PNG" else ".jpg"
@@ -355,7 +396,7 @@ def extract(bag_path: Path | str, out: Path | str, opts: ExtractOptions | None =
         res = ExtractResult(Path(bag_path), out, left_t, right_t)
         res.notes += [n for n in info.notes if not n.startswith("damaged")]   # damage is reported once, below
         infos = _camera_infos(bag, {"left": tp.camera_info_for(info, left_t),
-                                    "right": tp.camera_info_for(info, right_t)})
+                                    "right": tp.camera_info_for(info, right_t)}, res.notes)
         track, res.position_source = _track(bag, opts, res) if opts.position != "none" else (None, "none")
         if opts.min_travel_m > 0 and track is None:
             res.notes.append("--min-travel-m ignored: the bag has no positions")

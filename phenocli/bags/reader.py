@@ -12,6 +12,8 @@ and what, so the caller keeps every frame before it and reports the rest.
 
 from __future__ import annotations
 
+import re
+
 from collections.abc import Iterable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -20,6 +22,11 @@ from ..errors import PhenoError
 from . import mcapscan, ros1scan
 
 KIND_ROS1, KIND_ROS2 = "ros1", "ros2"
+
+
+def _split_order(path: Path) -> tuple:
+    """A split recording's files in recording order: bag_2.mcap before bag_10.mcap."""
+    return tuple(int(p) if p.isdigit() else p for p in re.split(r"(\d+)", path.name))
 
 
 @dataclass(frozen=True)
@@ -88,7 +95,7 @@ class Bag:
         self.damage: str | None = None
         self.bytes_done = 0
         self._reader = None
-        self._scan_file: Path | None = None
+        self._scan_files: list[Path] = []      # walked record by record when there is no usable index
         name = self.path.name.lower()
         kind = KIND_ROS1 if name.endswith((".bag", ".bag.active")) else KIND_ROS2
         self.info = BagInfo(self.path, kind, "", size_bytes=_size(self.path))
@@ -110,7 +117,7 @@ class Bag:
             reader.open()
         except Exception as exc:   # not indexed, index cut off, damaged: read it record by record
             reason = " ".join(str(a) for a in getattr(exc, "args", ())) or type(exc).__name__
-            self._start_scan(self.path, f"no usable index ({reason.rstrip('.')}): read record by record")
+            self._start_scan([self.path], f"no usable index ({reason.rstrip('.')}): read record by record")
             return
         self._reader = reader
         self.info.storage = "bag"
@@ -126,10 +133,11 @@ class Bag:
             reader.open()
         except Exception as exc:
             mcaps = ([self.path] if self.path.suffix.lower() == ".mcap"
-                     else sorted(self.path.glob("*.mcap")) if self.path.is_dir() else [])
+                     else sorted(self.path.glob("*.mcap"), key=_split_order) if self.path.is_dir() else [])
             reason = " ".join(str(a) for a in getattr(exc, "args", ())) or type(exc).__name__
-            if len(mcaps) == 1:
-                self._start_scan(mcaps[0], f"unreadable summary ({reason.rstrip('.')}): read record by record")
+            if mcaps:   # a split recording whose last file was cut short keeps the files before it
+                self._start_scan(mcaps, f"unreadable summary ({reason.rstrip('.')}): read record by record"
+                                        + (f", its {len(mcaps)} files in order" if len(mcaps) > 1 else ""))
                 return
             raise PhenoError(self.path, f"cannot open bag: {reason}") from None
         self._reader = reader
@@ -149,9 +157,9 @@ class Bag:
         inner = getattr(reader.storage, "storages", [])
         return "mcap" if inner and "mcap" in type(inner[0]).__name__.lower() else "sqlite3"
 
-    def _start_scan(self, file: Path, note: str) -> None:
-        """Fall back to walking the file; a first pass finds topics and counts (and the damage)."""
-        self._scan_file = file
+    def _start_scan(self, files: list[Path], note: str) -> None:
+        """Fall back to walking the files in order; a first pass finds topics and counts (and the damage)."""
+        self._scan_files = list(files)
         self.info.storage = "bag (no index)" if self.info.kind == KIND_ROS1 else "mcap (no summary)"
         self.info.notes.append(note)
         counts: dict[str, list] = {}
@@ -174,26 +182,31 @@ class Bag:
         from rosbags.typesys import get_types_from_msg
         registered: set[str] = set()
         self.damage = None
-        if self.info.kind == KIND_ROS1:
-            state = ros1scan.ScanState()
-            it = ((c.topic, ros2_name(c.msgtype), c.msgdef, t, raw) for c, t, raw in ros1scan.scan(self._scan_file, state))
-        else:
-            state = mcapscan.ScanState()
-            it = ((c.topic, c.msgtype, c.msgdef if c.schema_encoding == "ros2msg" else "", t, raw)
-                  for c, t, raw in mcapscan.scan(self._scan_file, state))
-        for topic, msgtype, defn, t, raw in it:
-            if msgtype not in registered:
-                registered.add(msgtype)
-                if defn and msgtype not in self.typestore.fielddefs:
-                    try:
-                        self.typestore.register(get_types_from_msg(defn, msgtype))
-                    except Exception:
-                        pass   # undecodable types show up when decoded, naming the topic
-            self.bytes_done = state.bytes_read
-            yield topic, msgtype, defn, t, raw
-        self.bytes_done = state.bytes_read
-        if state.problem:
-            self.damage = f"damaged or cut short at byte {state.stopped_at} ({state.problem})"
+        done_before = 0
+        for file in self._scan_files:
+            if self.info.kind == KIND_ROS1:
+                state = ros1scan.ScanState()
+                it = ((c.topic, ros2_name(c.msgtype), c.msgdef, t, raw) for c, t, raw in ros1scan.scan(file, state))
+            else:
+                state = mcapscan.ScanState()
+                it = ((c.topic, c.msgtype, c.msgdef if c.schema_encoding == "ros2msg" else "", t, raw)
+                      for c, t, raw in mcapscan.scan(file, state))
+            for topic, msgtype, defn, t, raw in it:
+                if msgtype not in registered:
+                    registered.add(msgtype)
+                    if defn and msgtype not in self.typestore.fielddefs:
+                        try:
+                            self.typestore.register(get_types_from_msg(defn, msgtype))
+                        except Exception:
+                            pass   # undecodable types show up when decoded, naming the topic
+                self.bytes_done = done_before + state.bytes_read
+                yield topic, msgtype, defn, t, raw
+            done_before += state.bytes_read
+            self.bytes_done = done_before
+            if state.problem:
+                where = f"{file.name} " if len(self._scan_files) > 1 else ""
+                self.damage = f"{where}damaged or cut short at byte {state.stopped_at} ({state.problem})"
+                return
 
     def _register(self, connections) -> None:
         """Add the bag's own message definitions to the type store (custom and newer types)."""
@@ -228,7 +241,7 @@ class Bag:
         wanted = None if topics is None else set(topics)
         lo = -1 if start_ns is None else start_ns
         hi = 1 << 63 if end_ns is None else end_ns
-        if self._scan_file is not None:
+        if self._scan_files:
             for topic, msgtype, _d, t, raw in self._scan_raw():
                 if (wanted is None or topic in wanted) and lo <= t < hi:
                     yield Message(topic, msgtype, t, raw)

@@ -48,9 +48,17 @@ def _rank(topic: str, msgtype: str) -> tuple[int, int]:
 
 
 def _partner(topic: str) -> str:
-    """The topic name with its left/right word swapped: how a right camera's topic mirrors the left's."""
+    """The topic name with its left/right word swapped: how a right camera's topic mirrors the left's
+    (``/cam_l/image_raw`` has ``/cam_r/image_raw``: a lone l or r between separators is a side too,
+    as :func:`_side` reads it)."""
     swap = {"left": "right", "right": "left", "Left": "Right", "Right": "Left", "LEFT": "RIGHT", "RIGHT": "LEFT"}
-    return re.sub(r"left|right|Left|Right|LEFT|RIGHT", lambda m: swap[m.group(0)], topic)
+    twin = re.sub(r"left|right|Left|Right|LEFT|RIGHT", lambda m: swap[m.group(0)], topic)
+    if twin != topic:
+        return twin
+    one = {"l": "r", "r": "l", "L": "R", "R": "L"}
+    parts = re.split(r"([/_])", topic)
+    last = max((i for i, p in enumerate(parts) if p and p not in "/_"), default=-1)
+    return "".join(one[p] if p in one and i != last else p for i, p in enumerate(parts))
 
 
 def _require(info: BagInfo, topic: str, what: str) -> Topic:
@@ -77,12 +85,14 @@ def choose_stereo(info: BagInfo, left: str | None = None, right: str | None = No
     if left and right:
         return left, right
     images = {n: t for n, t in info.topics.items() if t.msgtype in (IMAGE, COMPRESSED)}
+    # ROS 2 bags list topics that were advertised and never published on: no pair of those
+    live = {n for n, t in images.items() if t.count != 0}
     candidates = []
     for name, t in images.items():
         if _side(name) != "left" or (left and name != left):
             continue
         twin = right or _partner(name)
-        if twin in images:
+        if twin in images and twin != name and (left or right or (name in live and twin in live)):
             candidates.append((_rank(name, t.msgtype), name, twin))
     if not candidates:
         listed = ", ".join(f"{n} ({t.msgtype.split('/')[-1]})" for n, t in images.items()) or "no image topics"
@@ -106,7 +116,8 @@ def camera_info_for(info: BagInfo, image_topic: str) -> str | None:
 
 
 def first_of(info: BagInfo, msgtype: str) -> str | None:
-    names = [n for n, t in info.topics.items() if t.msgtype == msgtype]
+    """The first topic of ``msgtype`` that holds messages (or may: count unknown), by name."""
+    names = [n for n, t in info.topics.items() if t.msgtype == msgtype and t.count != 0]
     return names[0] if names else None
 
 
