@@ -713,3 +713,16 @@ def test_a_float_compressed_depth_is_refused_not_rounded():
     msg = SimpleNamespace(format="32FC1; compressedDepth png", data=np.frombuffer(payload, np.uint8))
     with pytest.raises(ImageDecodeError, match="float depth image"):
         _image_bytes(msg, "sensor_msgs/msg/CompressedImage", "png")
+
+
+def test_camera_info_of_zeros_before_the_calibration_loads_is_passed_over(tmp_path):
+    cl, cr = cameras()
+    zeros = dict(cl, K=[0.0] * 9, P=[0.0] * 12)
+    img = np.random.default_rng(3).integers(0, 255, (H, W, 3), dtype=np.uint8)
+    items = [("/stereo/left/camera_info", "info", zeros, T0), ("/stereo/right/camera_info", "info", zeros, T0),
+             ("/stereo/left/camera_info", "info", cl, T0 + 10**8), ("/stereo/right/camera_info", "info", cr, T0 + 10**8)]
+    items += [(f"/stereo/{s}/image_rect_color", "image", img, T0 + 2 * 10**8) for s in ("left", "right")]
+    res = extract(_write(tmp_path / "late", "mcap", items), tmp_path / "out", ExtractOptions(position="none"))
+    assert res.frames == 1 and res.calibration == "CameraInfo"
+    cal = load_calibration(tmp_path / "out" / "calibration")
+    assert cal.fx == pytest.approx(FX) and cal.baseline_m == pytest.approx(B)
