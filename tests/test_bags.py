@@ -726,3 +726,13 @@ def test_camera_info_of_zeros_before_the_calibration_loads_is_passed_over(tmp_pa
     assert res.frames == 1 and res.calibration == "CameraInfo"
     cal = load_calibration(tmp_path / "out" / "calibration")
     assert cal.fx == pytest.approx(FX) and cal.baseline_m == pytest.approx(B)
+
+
+def test_camera_info_without_a_baseline_is_no_stereo_calibration(tmp_path):
+    cl, _ = cameras()
+    img = np.random.default_rng(4).integers(0, 255, (H, W, 3), dtype=np.uint8)
+    items = [("/stereo/left/camera_info", "info", cl, T0), ("/stereo/right/camera_info", "info", cl, T0)]
+    items += [(f"/stereo/{s}/image_rect_color", "image", img, T0) for s in ("left", "right")]
+    res = extract(_write(tmp_path / "mono", "mcap", items), tmp_path / "out", ExtractOptions(position="none"))
+    assert res.frames == 1 and res.calibration != "CameraInfo"
+    assert "no usable CameraInfo (right P has no baseline" in " ".join(res.notes)

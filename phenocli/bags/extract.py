@@ -271,6 +271,9 @@ def _write_calibration(bag: Bag, infos: dict, opts: ExtractOptions, out: Path, r
             problems = {side: ("missing" if side not in infos else _usable_camera_info(infos[side]))
                         for side in ("left", "right")}
             bad = {k: v for k, v in problems.items() if v}
+            if not bad and float(_camera_info_arrays(infos["right"])["P"][0, 3]) == 0.0:
+                # each camera calibrated alone: no baseline, so no depth (ROS puts -fx·B in the right P)
+                bad = {"right": "P has no baseline (P[0,3] = 0: the cameras were not calibrated as a stereo pair)"}
             if bad:
                 why = "; ".join(f"{k} {v}" for k, v in bad.items())
                 res.notes.append(f"no usable CameraInfo ({why}): pass --calib to measure in millimetres")
