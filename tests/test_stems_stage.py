@@ -321,3 +321,87 @@ def test_a_rerun_restores_a_deleted_mask_and_drops_those_of_images_gone(folder, 
     assert (out / "masks" / "img0.png").exists()
     assert not any(out.glob("masks/**/img2.png"))
     assert set(pd.read_csv(out / "stems.csv")["frame"]) <= {"img0", "img1"}
+
+
+def test_an_empty_opaque_mask_is_no_stem_and_a_cut_jpeg_mask_is_refused(tmp_path):
+    from phenocli.errors import PhenoError
+    from phenocli.stems.stage import read_truth, truth_mask
+    black = np.zeros((H, W, 4), np.uint8)
+    black[..., 3] = 255                                     # an image with no stem, saved opaque
+    assert truth_mask(black).sum() == 0
+    _, t = scene(0)
+    whole = cv2.imencode(".jpg", t.astype(np.uint8) * 255)[1].tobytes()
+    (tmp_path / "m.jpg").write_bytes(whole[: len(whole) // 2])      # libjpeg greys the rest: "stem"
+    with pytest.raises(PhenoError, match="m.jpg: truth mask: truncated JPEG"):
+        read_truth(tmp_path / "m.jpg", (H, W))
+
+
+def test_a_png_truth_mask_wins_over_a_jpeg_of_the_same_name(folder):
+    from phenocli.stems.stage import truth_index
+    cv2.imwrite(str(folder / "truth" / "img0.jpg"), np.zeros((H, W), np.uint8))
+    assert truth_index(folder / "truth")["img0"].name == "img0.png"
+
+
+def test_a_dem_param_given_at_its_default_is_the_same_run(folder, tmp_path):
+    out = tmp_path / "out"
+    args = ["stems", str(folder / "images"), "--out", str(out), "--method", "dem", "-q"]
+    assert CliRunner().invoke(app, args).exit_code == 0
+    before = {p.name: p.stat().st_mtime_ns for p in (out / "masks").glob("*.png")}
+    assert CliRunner().invoke(app, args + ["--dem-param", "t_y=25", "--dem-param", "min_edge_px=20"]).exit_code == 0
+    assert {p.name: p.stat().st_mtime_ns for p in (out / "masks").glob("*.png")} == before      # nothing redone
+    r = CliRunner().invoke(app, args + ["--dem-param", "t_y=inf"])
+    assert r.exit_code == 2 and "t_y must be a finite number >= 0" in r.output
+
+
+def test_an_image_named_all_is_refused_when_scoring(folder, tmp_path):
+    img, truth = scene(1)
+    cv2.imwrite(str(folder / "images" / "ALL.png"), img)
+    cv2.imwrite(str(folder / "truth" / "ALL.png"), truth.astype(np.uint8) * 255)
+    r = CliRunner().invoke(app, ["stems", str(folder / "images"), "--out", str(tmp_path / "out"), "--method", "dem",
+                                 "--truth", str(folder / "truth"), "-q"])
+    assert r.exit_code == 2 and "ALL.png" in r.output and "pooled" in r.output
+
+
+def test_min_score_below_the_weights_own_floor_reaches_the_model(folder, tmp_path):
+    from phenocli.models.maskrcnn import build_stem_maskrcnn
+    from phenocli.models.weights import save_weights
+    from phenocli.stems import stage
+    torch.manual_seed(0)
+    model = build_stem_maskrcnn({"box_score_thresh": 0.3}, pretrained_backbone=False)
+    save_weights(tmp_path / "floor.pt", model, "stem_maskrcnn", {"box_score_thresh": 0.3}, {"note": "test"})
+    seen = []
+    real = stage._load
+
+    def spy(path):
+        m = real(path)
+        seen.append(m)
+        return m
+    stage._load = spy
+    try:
+        stage.run_stems(folder / "images", tmp_path / "out", ["maskrcnn"], maskrcnn=tmp_path / "floor.pt",
+                        score_threshold=0.05)
+    finally:
+        stage._load = real
+    assert seen[0].roi_heads.score_thresh == pytest.approx(0.05)
+
+
+def test_stems_synth_into_a_used_folder_keeps_only_its_own_scenes(tmp_path):
+    from phenocli.stems.nightsynth import write_night_scenes
+    write_night_scenes(tmp_path, 4, seed=0, width=96, height=72)
+    names = write_night_scenes(tmp_path, 2, seed=1, width=96, height=72)
+    (tmp_path / "images" / "mine.png").write_bytes(b"x")          # not the generator's: left alone
+    assert sorted(p.stem for p in (tmp_path / "masks").glob("*.png")) == sorted(names)
+    assert sorted(p.stem for p in (tmp_path / "images").glob("night_*.png")) == sorted(names)
+    assert (tmp_path / "images" / "mine.png").exists()
+
+
+def test_stem_training_refuses_a_mask_of_another_size(tmp_path):
+    from phenocli.errors import PhenoError
+    from phenocli.stems.train import load_stem_set
+    img, truth = scene(0)
+    (tmp_path / "images").mkdir()
+    (tmp_path / "masks").mkdir()
+    cv2.imwrite(str(tmp_path / "images" / "a.png"), img)
+    cv2.imwrite(str(tmp_path / "masks" / "a.png"), cv2.resize(truth.astype(np.uint8) * 255, (2 * W, 2 * H)))
+    with pytest.raises(PhenoError, match=f"a.png: truth mask is {2 * W}×{2 * H} but the image is {W}×{H}"):
+        load_stem_set(tmp_path)

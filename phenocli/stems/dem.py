@@ -25,7 +25,7 @@ integer pixel indices; distances are in pixels.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 
 import cv2
 import numpy as np
@@ -55,6 +55,14 @@ class DemParams:
     pcnn_iterations: int = 10  # SPCNN iterations at most
     segmentation: str = "pcnn"  # "pcnn" | "otsu"
     blur_sigma: float = 2.0  # Gaussian smoothing before Canny and Sobel (0: none): stem hairs and leaf veins otherwise break the outlines
+
+    def __post_init__(self):
+        # every value in its declared type: t_y=25 given and the default 25 are one setting (a run's
+        # rerun key is built from these values, where 25 and 25.0 would read as two)
+        for f in fields(self):
+            kind = {"float": float, "int": int, float: float, int: int}.get(f.type)
+            if kind is not None and not isinstance(getattr(self, f.name), bool):
+                setattr(self, f.name, kind(getattr(self, f.name)))
 
 
 @dataclass(eq=False)

@@ -885,7 +885,9 @@ def write_night_scenes(out_dir, count: int, seed: int = 0, lightings=LIGHTINGS, 
     (name, seed, lighting, distance_mm) and ``coco.json`` (one "stem" category; one
     annotation per stem instance with bbox [x, y, w, h] in px, area in px, iscrowd 0, an
     uncompressed column-major RLE segmentation and ``kind`` "main" or "lateral"). Every file
-    is written atomically (temporary file in the same folder, then rename).
+    is written atomically (temporary file in the same folder, then rename), and the scenes an
+    earlier call left in ``out_dir`` (``night_*.png`` not among these) are removed afterwards, so
+    images/ and masks/ hold what scenes.csv and coco.json list.
     """
     if int(count) < 0:
         raise ValueError(f"count must be >= 0, got {count}")
@@ -929,4 +931,9 @@ def write_night_scenes(out_dir, count: int, seed: int = 0, lightings=LIGHTINGS, 
     coco = {"info": {"description": "phenocli night tomato stems (synthetic)"},
             "images": images, "annotations": annotations, "categories": [{"id": 1, "name": "stem"}]}
     atomic_write_bytes(out / "coco.json", json.dumps(coco).encode())
+    keep = {f"{n}.png" for n in names}
+    for sub in ("images", "masks"):
+        for p in (out / sub).glob("night_*.png") if (out / sub).is_dir() else []:
+            if p.name not in keep:
+                p.unlink()
     return names

@@ -30,6 +30,7 @@ import pandas as pd
 from .. import __version__
 from ..atomic import Throttled, atomic_write_bytes, check_out_folder
 from ..errors import PhenoError
+from ..imagefiles import read_raw
 from ..inputs import IMAGE_EXTS
 from ..metrics import pixel_counts, precision_recall_f1
 from ..reports import atomic_write_csv, atomic_write_json, sha256_file
@@ -94,6 +95,8 @@ def parse_dem_params(items: list[str]):
             values[key] = kind(value) if kind is not str else value
         except ValueError:
             raise PhenoError(None, f"--dem-param {item!r}: {key} must be a {kind.__name__}") from None
+        if kind in (int, float) and not (math.isfinite(values[key]) and values[key] >= 0):
+            raise PhenoError(None, f"--dem-param {item!r}: {key} must be a finite number >= 0")
     params = DemParams(**values)
     if params.segmentation not in ("pcnn", "otsu"):
         raise PhenoError(None, "--dem-param segmentation must be pcnn or otsu")
@@ -115,9 +118,10 @@ def _load(path: Path):
 
 
 def truth_index(truth: Path) -> dict[str, Path]:
-    """{image name: truth mask file} of a truth folder (any image extension, any case), listed once."""
+    """{image name: truth mask file} of a truth folder (any image extension, any case), listed once;
+    of NAME.png and another NAME.*, the PNG (lossless, as a mask should be)."""
     found: dict[str, Path] = {}
-    for p in sorted(truth.iterdir()):
+    for p in sorted(truth.iterdir(), key=lambda p: (p.suffix.lower() != ".png", p.name)):
         if p.is_file() and p.suffix.lower() in IMAGE_EXTS:
             found.setdefault(p.stem, p)
     return found
@@ -127,20 +131,22 @@ def truth_mask(m: np.ndarray) -> np.ndarray:
     """Stem pixels of a truth mask image as read (any channels, 8 or 16 bits): those above half its
     largest value in any colour channel, so 0/255 and 0/1 label images, coloured masks and JPEG
     masks (whose compression noise lies near 0) all read right. An alpha channel counts only when
-    the colour channels hold nothing (a mask drawn in alpha alone)."""
+    the colour channels hold nothing and it does vary (a mask drawn in alpha alone): an opaque black
+    mask is an image with no stem, not one that is all stem."""
     if m.ndim == 3 and m.shape[2] in (2, 4):
         colour, alpha = m[..., :-1], m[..., -1]
-        m = colour if colour.max() > 0 else alpha
+        m = colour if colour.max() > 0 or alpha.min() == alpha.max() else alpha
     level = m.max(axis=2) if m.ndim == 3 else m
     top = int(level.max())
     return level > top / 2 if top > 0 else np.zeros(level.shape, bool)
 
 
-def _read_truth(path: Path, shape) -> np.ndarray:
+def read_truth(path: Path, shape) -> np.ndarray:
     """A truth mask (:func:`truth_mask`); PhenoError when it cannot be read or its size is not the image's."""
-    m = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
-    if m is None:
-        raise PhenoError(path, "truth mask cannot be read")
+    try:
+        m = read_raw(path)        # a JPEG cut short would read as grey, above half: all stem
+    except PhenoError as exc:
+        raise PhenoError(path, f"truth mask: {exc.problem}") from None
     if m.shape[:2] != tuple(shape):
         raise PhenoError(path, f"truth mask is {m.shape[1]}×{m.shape[0]} but the image is {shape[1]}×{shape[0]}")
     return truth_mask(m)
@@ -203,11 +209,19 @@ def run_stems(input: Path, out: Path, methods: list[str], *, truth: Path | None 
         if written == f or written in f.parents:
             raise PhenoError(out, f"--out's masks/ would overlap {what} ({folder}): give another --out")
     truths = truth_index(Path(truth)) if truth is not None else {}
+    if truth is not None and any(p.stem == "ALL" for p in images):
+        raise PhenoError(next(p for p in images if p.stem == "ALL"), "an image named ALL would be taken for "
+                         "metrics.csv's row pooled over all images: rename it")
     need = needed_models(methods)
     paths = {k: _weights(maskrcnn if k == "maskrcnn" else cascade, k) for k in need}
     models = StemModels(score_threshold=score_threshold)
     for k, p in paths.items():
-        setattr(models, k, _load(p))
+        model = _load(p)
+        # the file's own floor (0.3 for the shipped ones) would hide instances a lower --min-score asks for
+        heads = getattr(model, "roi_heads", None)
+        if heads is not None and getattr(heads, "score_thresh", 0.0) > score_threshold:
+            heads.score_thresh = float(score_threshold)
+        setattr(models, k, model)
     dem_params = dem_params or DemParams()
     key = json.dumps({"phenocli": __version__, "methods": methods, "weights": {k: sha256_file(p) for k, p in paths.items()},
                       "dem": vars(dem_params), "score_threshold": score_threshold}, sort_keys=True, default=str)
@@ -268,7 +282,7 @@ def run_stems(input: Path, out: Path, methods: list[str], *, truth: Path | None 
                     res.failures.append((name, f"no truth mask {Path(truth) / (name + '.png')}"))
                     continue
                 try:
-                    t = _read_truth(truths[name], image.shape[:2])
+                    t = read_truth(truths[name], image.shape[:2])
                 except PhenoError as exc:
                     res.failures.append((name, str(exc)))
                     continue

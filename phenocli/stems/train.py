@@ -37,7 +37,7 @@ from ..models.maskrcnn import build_stem_maskrcnn, stem_mask
 from ..models.weights import save_weights
 from ..training.datasets import split
 from ..runner import read_image
-from .stage import truth_mask
+from .stage import read_truth
 from ..training.engine import train_one_epoch
 
 KIND = "stem_maskrcnn"
@@ -57,9 +57,15 @@ def load_stem_set(folder: Path | str) -> list[dict]:
             path = folder / im["file_name"]
             image = read_image(path)
             h, w = image.shape[:2]
+            if (im.get("height"), im.get("width")) not in ((None, None), (h, w)):
+                raise PhenoError(coco, f"says image '{im['file_name']}' is {im.get('width')}×{im.get('height')} "
+                                       f"but the file is {w}×{h}")
             masks = []
             for a in anns.get(im["id"], []):
                 seg = a.get("segmentation")
+                if isinstance(seg, dict) and list(seg.get("size", (h, w))) != [h, w]:
+                    raise PhenoError(coco, f"annotation {a.get('id')}: its RLE mask is {seg.get('size')} (H, W) "
+                                           f"but image '{im['file_name']}' is {h}×{w}")
                 m = decode_rle(seg, h, w) if isinstance(seg, dict) else rasterize_polygons(seg or [], h, w)
                 if m.any():
                     masks.append(m)
@@ -74,10 +80,7 @@ def load_stem_set(folder: Path | str) -> list[dict]:
         if not m.is_file():
             continue
         image = read_image(p)
-        truth = cv2.imread(str(m), cv2.IMREAD_UNCHANGED)
-        if truth is None:
-            raise PhenoError(m, "mask cannot be read")
-        truth = truth_mask(truth)          # as the evaluation reads it: RGBA, JPEG and 0/1 masks alike
+        truth = read_truth(m, image.shape[:2])   # as the evaluation reads it: RGBA, JPEG and 0/1 masks alike
         n, lab = cv2.connectedComponents(truth.astype(np.uint8))
         masks = np.array([lab == k for k in range(1, n) if (lab == k).sum() >= 30], bool).reshape(-1, *truth.shape)
         samples.append({"name": p.stem, "image": image, "masks": masks, "truth": truth})
