@@ -736,3 +736,34 @@ def test_camera_info_without_a_baseline_is_no_stereo_calibration(tmp_path):
     res = extract(_write(tmp_path / "mono", "mcap", items), tmp_path / "out", ExtractOptions(position="none"))
     assert res.frames == 1 and res.calibration != "CameraInfo"
     assert "no usable CameraInfo (right P has no baseline" in " ".join(res.notes)
+
+
+def test_a_rerun_on_an_unchanged_bag_does_not_read_it_again(tmp_path, monkeypatch):
+    from phenocli.bags import extract as ex
+    fr = frames(4)
+    odo = [(f.stamp_ns, 0.1 * i, 0.0) for i, f in enumerate(fr)]
+    p = write_stereo_bag(tmp_path / "a.bag", fr, storage="ros1", cameras=cameras(), odometry=odo)
+    first = extract(p, tmp_path / "out", ExtractOptions())
+    opened = []
+    real = ex.Bag
+
+    class Counting(real):
+        def __init__(self, *a, **k):
+            opened.append(1)
+            super().__init__(*a, **k)
+    monkeypatch.setattr(ex, "Bag", Counting)
+    again = extract(p, tmp_path / "out", ExtractOptions(progress=True))
+    assert opened == [] and (again.frames, again.written, again.existing) == (4, 0, 4)
+    assert (again.position_source, again.calibration, again.left_topic) == \
+        (first.position_source, first.calibration, first.left_topic)
+    assert any("not read again" in n for n in again.notes)
+    # anything it read that changed, or a frame gone, and the bag is read again
+    (tmp_path / "out" / "left" / f"{frame_name(fr[1].stamp_ns)}.png").unlink()
+    assert extract(p, tmp_path / "out", ExtractOptions()).written == 1 and len(opened) == 1
+    assert extract(p, tmp_path / "out", ExtractOptions(every=2)).frames == 2 and len(opened) == 2
+    p.unlink()
+    write_stereo_bag(p, frames(3, seed=4), storage="ros1", cameras=cameras())      # the drive recorded again
+    assert extract(p, tmp_path / "out", ExtractOptions(every=2)).frames == 2 and len(opened) == 3
+    (tmp_path / "plots.csv").write_text("plot_id,start_m,end_m\nP1,0,1\n")           # plots added beside it
+    extract(p, tmp_path / "out", ExtractOptions(every=2))
+    assert len(opened) == 4 and (tmp_path / "out" / "plots.csv").is_file()

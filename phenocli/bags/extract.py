@@ -387,6 +387,10 @@ def extract(bag_path: Path | str, out: Path | str, opts: ExtractOptions | None =
     log = log or (lambda s: None)
     t_start = time.time()
     _check_owner(out, Path(bag_path))
+    again = _unchanged(out, Path(bag_path), opts)
+    if again is not None:
+        log(f"extract: {again.frames} frame(s) in {out}, unchanged since the last extraction (bag not read again)")
+        return again
     with Bag(bag_path) as bag:
         info = bag.info
         try:
@@ -614,6 +618,61 @@ def _write_tables(out: Path, res: ExtractResult, kept: list[tuple[str, int]], tr
         os.remove(out / "failures.csv")
 
 
+def _fingerprint(bag_path: Path, opts: ExtractOptions) -> dict:
+    """What an extraction read, cheaply: the bag's files (name, bytes, mtime), the --calib files and
+    the plots table beside the bag (their sha256), and the phenocli version. Equal fingerprints and
+    options mean a rerun would write what is there already."""
+    p = Path(bag_path)
+    files = sorted(f for f in p.rglob("*") if f.is_file()) if p.is_dir() else [p]
+    calib = Path(opts.calib) if opts.calib is not None else None
+    calib_files = ([calib] if calib.is_file() else sorted(f for f in calib.iterdir() if f.is_file())) \
+        if calib is not None and calib.exists() else []
+    plots = plots_beside(p)
+    return {"phenocli_version": __version__,
+            "bag_files": [[str(f.relative_to(p)) if p.is_dir() else f.name, f.stat().st_size, f.stat().st_mtime_ns]
+                          for f in files],
+            "calib_sha256": {str(f): sha256_file(f) for f in calib_files},
+            "plots": [str(plots), sha256_file(plots)] if plots is not None else None}
+
+
+def _comparable(opts: ExtractOptions) -> dict:
+    return {k: (str(v) if isinstance(v, Path) else v) for k, v in asdict(opts).items() if k != "progress"}
+
+
+def _unchanged(out: Path, bag_path: Path, opts: ExtractOptions) -> ExtractResult | None:
+    """The last extraction's result when OUT holds it whole and nothing it read has changed (the bag,
+    the options, --calib, the plots table, phenocli); None when the bag must be read again.
+
+    A cron job reruns on the same drive every night: re-reading gigabytes to write nothing new is
+    the slow part of such a rerun."""
+    import json
+    try:
+        prov = json.loads((out / "extract.json").read_text())
+        before = prov["result"]
+        same = (prov.get("fingerprint") == _fingerprint(bag_path, opts)
+                and prov.get("options_compared") == _comparable(opts)
+                and all((out / "calibration" / n).is_file() and sha256_file(out / "calibration" / n) == h
+                        for n, h in prov["calibration_sha256"].items()))
+        if not same:
+            return None
+        table = out / ("frames.csv" if (out / "frames.csv").is_file() else "stamps.csv")
+        names = pd.read_csv(table, dtype={"frame": str}, keep_default_na=False)["frame"] if table.is_file() else []
+        present = {f.stem for f in (out / "left").iterdir()} & {f.stem for f in (out / "right").iterdir()}
+        disparities = len(list((out / "disparity").glob("*.npy"))) if (out / "disparity").is_dir() else 0
+        # every frame still there (a deleted one is written again), frames.csv naming only those
+        if len(present) != before["frames"] or not set(names) <= present or disparities != before["disparities"]:
+            return None
+        fields_ = {f for f in ExtractResult.__dataclass_fields__}
+        res = ExtractResult(**{k: v for k, v in before.items() if k in fields_})
+    except (OSError, ValueError, KeyError, TypeError):
+        return None
+    res.bag, res.out = Path(bag_path), out
+    res.failures = [tuple(f) for f in res.failures]
+    res.existing, res.written = res.existing + res.written, 0
+    res.notes = list(res.notes) + ["unchanged since the last extraction: the bag was not read again"]
+    return res
+
+
 def _provenance(res: ExtractResult, opts: ExtractOptions, bag_path, info, seconds: float) -> dict:
     p = Path(bag_path)
     st = p.stat()
@@ -628,5 +687,7 @@ def _provenance(res: ExtractResult, opts: ExtractOptions, bag_path, info, second
         "calibration_sha256": {f.name: sha256_file(f) for f in cal},
         "result": d | {"frames": res.frames},
         "seconds": round(seconds, 2),
+        "fingerprint": _fingerprint(p, opts),
+        "options_compared": _comparable(opts),
     }
 
