@@ -13,7 +13,6 @@ and what, so the caller keeps every frame before it and reports the rest.
 from __future__ import annotations
 
 import re
-
 from collections.abc import Iterable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -204,8 +203,8 @@ class Bag:
             done_before += state.bytes_read
             self.bytes_done = done_before
             if state.problem:
-                where = f"{file.name} " if len(self._scan_files) > 1 else ""
-                self.damage = f"{where}damaged or cut short at byte {state.stopped_at} ({state.problem})"
+                where = f" of {file.name}" if len(self._scan_files) > 1 else ""
+                self.damage = f"damaged or cut short at byte {state.stopped_at}{where} ({state.problem})"
                 return
 
     def _register(self, connections) -> None:
