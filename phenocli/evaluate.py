@@ -173,7 +173,7 @@ def count_errors(plots: pd.DataFrame, truth_row: pd.DataFrame, frames: pd.DataFr
     seen = np.isfinite(length) & (length > 0) & np.array([bool(s) for s in stretches])
     if frames is None:
         span = (out["covered_to_m"] - out["covered_from_m"]).to_numpy(float)
-        seen &= np.isclose(length, span, rtol=1e-6, atol=1e-6)
+        seen &= np.abs(length - span) <= 1e-4    # m: the CSV keeps lengths to 0.01 mm; gaps are wider
     out["stalks_per_m"] = np.where(seen, out["stalks"] / np.where(seen, length, 1.0), np.nan)
     true = np.array([np.count_nonzero(on_stretches(pos, s)) if ok else np.nan for s, ok in zip(stretches, seen)], float)
     out["true_stalks"] = pd.array([int(t) if ok else None for t, ok in zip(true, seen)], dtype="Int64")
