@@ -289,10 +289,11 @@ def evaluate_run(run_dir: Path, truth_coco: Path, row_csv: Path | None, out: Pat
                               "replaced; give another folder (the default is RUN/evaluation)")
     truth = load_coco_detections(truth_coco, data)
     sizes = {frame_name_of(im["file_name"]): (im["height"], im["width"]) for im in data["images"]}
+    stalks = read_stalks_csv(stalks_path) if stalks_path.exists() else None   # read once: boxes and widths
     if (run_dir / "detections.json").exists():
         pred = load_coco_detections(run_dir / "detections.json")
     else:
-        s = read_stalks_csv(stalks_path)
+        s = stalks
         frames_csv = run_dir / "frames.csv"
         if frames_csv.exists():
             done = list(_read_names_csv(frames_csv, "frame")["frame"])
@@ -316,10 +317,10 @@ def evaluate_run(run_dir: Path, truth_coco: Path, row_csv: Path | None, out: Pat
     rows.append(("det_n_frames", len(truth), ""))
     files: dict[str, object] = {}     # name in OUT -> DataFrame (CSV) or PNG image
     notes = []
-    if stalks_path.exists():
+    if stalks is not None:
         tb = truth_boxes(truth_coco, data)
         tb = tb[tb["frame"].isin(list(pred))]
-        errs = width_errors(read_stalks_csv(stalks_path), tb)
+        errs = width_errors(stalks, tb)
         ok = errs[errs["status"] == "ok"]
         summ = width_summary(ok)
         rows += [("width_mae", summ["mae_mm"], "mm"), ("width_rmse", summ["rmse_mm"], "mm"),

@@ -23,7 +23,7 @@ from .atomic import Throttled, atomic_write_bytes, check_out_folder
 from .calibration import StereoCalibration, load_calibration
 from .detections import Detection, load_detections, read_frame_detections, write_coco, write_frame_detections
 from .errors import FrameError, PhenoError
-from .imagefiles import bit_depth, jpeg_is_complete, read_image, read_raw, to_bgr8  # noqa: F401 (re-exported)
+from .imagefiles import bit_depth, read_raw, to_bgr8
 from .inputs import Discovery, Frame, discover, read_frame_positions, read_plots
 from .pipeline import Pipeline
 from .reports import (atomic_write_csv, atomic_write_json, provenance, read_stalks_csv, sha256_file, sha256_listing,

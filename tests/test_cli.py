@@ -384,7 +384,7 @@ def test_sixteen_bit_and_grey_images_are_read_by_their_bit_depth(folder):
     left = cv2.imread(str(inp / "left" / "f0.png"))
     cv2.imwrite(str(inp / "left" / "f0.png"), left.astype(np.uint16) << 4)     # 12-bit data in a 16-bit PNG
     cv2.imwrite(str(inp / "right" / "f0.png"), cv2.cvtColor(left, cv2.COLOR_BGR2GRAY))
-    from phenocli.runner import read_image
+    from phenocli.imagefiles import read_image
     img = read_image(inp / "left" / "f0.png")
     assert img.dtype == np.uint8 and np.array_equal(img, left)
     assert read_image(inp / "right" / "f0.png").shape == left.shape
@@ -467,7 +467,7 @@ def test_a_jpeg_cut_short_is_a_failed_frame_not_an_empty_one(folder):
             cv2.imwrite(str(inp / side / f"{name}.jpg"), img, [cv2.IMWRITE_JPEG_QUALITY, 95])
     whole = (inp / "left" / "f1.jpg").read_bytes()
     (inp / "left" / "f1.jpg").write_bytes(whole[: len(whole) * 2 // 3])    # a card pulled mid-write
-    from phenocli.runner import jpeg_is_complete
+    from phenocli.imagefiles import jpeg_is_complete
     assert jpeg_is_complete(whole) and jpeg_is_complete(whole + b"\0" * 16)  # padding after the end is fine
     assert not jpeg_is_complete(whole[: len(whole) * 2 // 3])
     coco.write_text(coco.read_text().replace(".png", ".jpg"))

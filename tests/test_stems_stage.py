@@ -372,8 +372,8 @@ def test_min_score_below_the_weights_own_floor_reaches_the_model(folder, tmp_pat
     seen = []
     real = stage._load
 
-    def spy(path):
-        m = real(path)
+    def spy(*args):
+        m = real(*args)
         seen.append(m)
         return m
     stage._load = spy

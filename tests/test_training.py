@@ -851,7 +851,7 @@ def test_masks_in_a_second_colour_are_refused_when_the_colour_was_guessed(tmp_pa
 
 
 def test_sixteen_bit_masks_and_images_read_as_the_pipeline_reads_them(tmp_path):
-    from phenocli.runner import read_image as pipeline_read
+    from phenocli.imagefiles import read_image as pipeline_read
     img16 = (stalk_image([(10, 5, 20, 90)]).astype(np.uint16) * 16)      # a 12-bit camera's frame
     (tmp_path / "t" / "images").mkdir(parents=True)
     (tmp_path / "t" / "masks").mkdir(parents=True)

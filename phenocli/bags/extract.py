@@ -635,8 +635,13 @@ def _fingerprint(bag_path: Path, opts: ExtractOptions) -> dict:
             "plots": [str(plots), sha256_file(plots)] if plots is not None else None}
 
 
-def _comparable(opts: ExtractOptions) -> dict:
-    return {k: (str(v) if isinstance(v, Path) else v) for k, v in asdict(opts).items() if k != "progress"}
+def _options(opts: ExtractOptions) -> dict:
+    """The options as extract.json records them; :func:`_unchanged` compares all but ``progress``."""
+    return {k: (str(v) if isinstance(v, Path) else v) for k, v in asdict(opts).items()}
+
+
+def _what_it_selects(options: dict) -> dict:
+    return {k: v for k, v in options.items() if k != "progress"}
 
 
 def _unchanged(out: Path, bag_path: Path, opts: ExtractOptions) -> ExtractResult | None:
@@ -650,7 +655,7 @@ def _unchanged(out: Path, bag_path: Path, opts: ExtractOptions) -> ExtractResult
         prov = json.loads((out / "extract.json").read_text())
         before = prov["result"]
         same = (prov.get("fingerprint") == _fingerprint(bag_path, opts)
-                and prov.get("options_compared") == _comparable(opts)
+                and _what_it_selects(prov["options"]) == _what_it_selects(_options(opts))
                 and all((out / "calibration" / n).is_file() and sha256_file(out / "calibration" / n) == h
                         for n, h in prov["calibration_sha256"].items()))
         if not same:
@@ -662,8 +667,7 @@ def _unchanged(out: Path, bag_path: Path, opts: ExtractOptions) -> ExtractResult
         # every frame still there (a deleted one is written again), frames.csv naming only those
         if len(present) != before["frames"] or not set(names) <= present or disparities != before["disparities"]:
             return None
-        fields_ = {f for f in ExtractResult.__dataclass_fields__}
-        res = ExtractResult(**{k: v for k, v in before.items() if k in fields_})
+        res = ExtractResult(**{k: v for k, v in before.items() if k in ExtractResult.__dataclass_fields__})
     except (OSError, ValueError, KeyError, TypeError):
         return None
     res.bag, res.out = Path(bag_path), out
@@ -683,11 +687,10 @@ def _provenance(res: ExtractResult, opts: ExtractOptions, bag_path, info, second
         "phenocli_version": __version__,
         "bag": {"path": str(p.resolve()), "bytes": info.size_bytes, "mtime": st.st_mtime, "storage": info.storage,
                 "kind": info.kind, "topics": {k: {"type": t.msgtype, "messages": t.count} for k, t in info.topics.items()}},
-        "options": {k: (str(v) if isinstance(v, Path) else v) for k, v in asdict(opts).items()},
+        "options": _options(opts),
         "calibration_sha256": {f.name: sha256_file(f) for f in cal},
         "result": d | {"frames": res.frames},
         "seconds": round(seconds, 2),
         "fingerprint": _fingerprint(p, opts),
-        "options_compared": _comparable(opts),
     }
 

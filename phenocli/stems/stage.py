@@ -30,11 +30,11 @@ import pandas as pd
 from .. import __version__
 from ..atomic import Throttled, atomic_write_bytes, check_out_folder
 from ..errors import PhenoError
-from ..imagefiles import read_raw
+from ..imagefiles import read_image, read_raw
 from ..inputs import IMAGE_EXTS
 from ..metrics import pixel_counts, precision_recall_f1
 from ..reports import atomic_write_csv, atomic_write_json, sha256_file
-from ..runner import STATE_SAVE_S, read_image
+from ..runner import STATE_SAVE_S
 from .methods import METHODS, StemModels, needed_models, overlay, recognise_stems, stem_regions
 
 WEIGHTS = {"maskrcnn": "stems_maskrcnn.pt", "cascade": "stems_cascade.pt"}
@@ -108,12 +108,17 @@ def _weights(param: Path | None, name: str) -> Path:
     return Path(param) if param else WEIGHTS_DIR / WEIGHTS[name]
 
 
-def _load(path: Path):
+def _load(path: Path, score_threshold: float):
+    """The stem Mask R-CNN of ``path``, ready for inference, keeping instances down to ``score_threshold``."""
     from ..models.inference import prepare_for_inference
     from ..models.weights import load_weights
     if not path.exists():
         raise PhenoError(path, "stem Mask R-CNN weights file does not exist (train one with `phenocli train stems`)")
     model, _ = load_weights(path, "stem_maskrcnn")
+    # the file's own floor (0.3 for the shipped ones) would hide instances a lower --min-score asks for
+    heads = getattr(model, "roi_heads", None)
+    if heads is not None and getattr(heads, "score_thresh", 0.0) > score_threshold:
+        heads.score_thresh = float(score_threshold)
     return prepare_for_inference(model)   # inference only: same outputs, faster on the CPU
 
 
@@ -216,12 +221,7 @@ def run_stems(input: Path, out: Path, methods: list[str], *, truth: Path | None 
     paths = {k: _weights(maskrcnn if k == "maskrcnn" else cascade, k) for k in need}
     models = StemModels(score_threshold=score_threshold)
     for k, p in paths.items():
-        model = _load(p)
-        # the file's own floor (0.3 for the shipped ones) would hide instances a lower --min-score asks for
-        heads = getattr(model, "roi_heads", None)
-        if heads is not None and getattr(heads, "score_thresh", 0.0) > score_threshold:
-            heads.score_thresh = float(score_threshold)
-        setattr(models, k, model)
+        setattr(models, k, _load(p, score_threshold))
     dem_params = dem_params or DemParams()
     key = json.dumps({"phenocli": __version__, "methods": methods, "weights": {k: sha256_file(p) for k, p in paths.items()},
                       "dem": vars(dem_params), "score_threshold": score_threshold}, sort_keys=True, default=str)

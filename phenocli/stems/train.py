@@ -31,14 +31,14 @@ import torch
 from ..atomic import atomic_write
 from ..detections import decode_rle, rasterize_polygons
 from ..errors import PhenoError
+from ..imagefiles import read_image
 from ..metrics import pixel_counts, pixel_metrics
 from ..models.detector import to_tensor
 from ..models.maskrcnn import build_stem_maskrcnn, stem_mask
 from ..models.weights import save_weights
 from ..training.datasets import split
-from ..runner import read_image
-from .stage import read_truth
 from ..training.engine import train_one_epoch
+from .stage import read_truth
 
 KIND = "stem_maskrcnn"
 

@@ -326,6 +326,19 @@ def _name(root: Path, image_path: Path, fallback: str) -> str:
         return fallback
 
 
+def _stated_size(height, width, path: Path, what: str) -> tuple[int, int] | None:
+    """(H, W) px as an annotation file states them; None for 0, what some exporters write for "not
+    known" (LabelMe's 0, a COCO export's 0 × 0). PhenoError naming ``path`` for anything but whole
+    numbers >= 0."""
+    try:
+        size = (int(height), int(width))
+    except (TypeError, ValueError):
+        size = (-1, -1)
+    if min(size) < 0:
+        raise PhenoError(path, f"{what} must be whole numbers >= 0, got {width!r} × {height!r}")
+    return size if min(size) > 0 else None
+
+
 def _coco_records(path: Path, data: dict, root: Path, label: str | None, notes: list[str],
                   crowd_objects: bool = False) -> list[Record]:
     images = data["images"]
@@ -358,14 +371,8 @@ def _coco_records(path: Path, data: dict, root: Path, label: str | None, notes: 
     sizes: dict = {}
     for i, im in by_id.items():
         if "height" in im and "width" in im:
-            try:
-                size = (int(im["height"]), int(im["width"]))
-            except (TypeError, ValueError):
-                size = (-1, -1)
-            if min(size) < 0:
-                raise PhenoError(path, f"image {im['id']!r}: width and height must be whole numbers >= 0, got "
-                                       f"{im['width']!r} × {im['height']!r}")
-            if min(size) > 0:   # 0 × 0 is what some exporters write for "not known", as LabelMe's 0
+            size = _stated_size(im["height"], im["width"], path, f"image {im['id']!r}: width and height")
+            if size is not None:
                 sizes[i] = size
     shapes: dict = {i: [] for i in by_id}
     crowd = empty = outside = 0
@@ -481,13 +488,7 @@ def _labelme_record(path: Path, data: dict, root: Path, label: str | None, notes
         shapes.append((Detection(k, float(x1), float(y1), float(x2), float(y2), 1.0, polys or None), bool(polys)))
     size = None
     if data.get("imageHeight") and data.get("imageWidth"):
-        try:
-            size = (int(data["imageHeight"]), int(data["imageWidth"]))
-        except (TypeError, ValueError):
-            size = (-1, -1)
-        if min(size) < 0:
-            raise PhenoError(path, f"imageWidth and imageHeight must be whole numbers >= 0, got "
-                                   f"{data['imageWidth']!r} × {data['imageHeight']!r}")
+        size = _stated_size(data["imageHeight"], data["imageWidth"], path, "imageWidth and imageHeight")
     return Record(_name(root, ip, path.stem), ip, path, "labelme", shapes, size,
                   image_data=data.get("imageData") if not ip.is_file() else None)
 
