@@ -22,6 +22,33 @@ def jpeg_is_complete(data: bytes) -> bool:
     return data.rfind(b"\xff\xd9") > data.rfind(b"\xff\xda") >= 0
 
 
+PNG_END = b"IEND\xaeB`\x82"     # a PNG's last chunk: IEND and its CRC (it holds no data)
+
+
+def file_is_complete(data: bytes) -> bool:
+    """False for a JPEG or PNG cut short (a JPEG without its end-of-image marker after the last scan,
+    a PNG without its closing IEND chunk near the end); True for any other file, which cannot be told.
+    A few bytes some writers leave after the end are allowed."""
+    if data[:2] == b"\xff\xd8":
+        return jpeg_is_complete(data)
+    if data[:8] == b"\x89PNG\r\n\x1a\n":
+        return PNG_END in data[-1024:]
+    return True
+
+
+def stored_size(path: Path) -> tuple[int, int] | None:
+    """(H, W) in pixels as the file stores them (no EXIF turn), read from its header alone; None when
+    the header does not tell (not an image, or a format only OpenCV reads)."""
+    from PIL import Image
+
+    try:
+        with Image.open(path) as im:
+            w, h = im.size
+    except Exception:       # PIL's errors for unreadable files vary by format; decoding will say why
+        return None
+    return int(h), int(w)
+
+
 def read_raw(path: Path) -> np.ndarray:
     """The image's pixels as stored (8- or 16-bit, 1, 3 or 4 channels); FrameError when unreadable."""
     try:
@@ -30,6 +57,8 @@ def read_raw(path: Path) -> np.ndarray:
         raise FrameError(path, f"cannot read image: {e.strerror or e}") from None
     if data[:2] == b"\xff\xd8" and not jpeg_is_complete(data):
         raise FrameError(path, "truncated JPEG (no end-of-image marker after its last scan)")
+    if not file_is_complete(data):
+        raise FrameError(path, "truncated PNG (no IEND chunk at its end)")
     img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED) if data else None
     if img is None:
         raise FrameError(path, "cannot read image (missing, truncated or not an image)")

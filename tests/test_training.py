@@ -771,10 +771,21 @@ def test_weights_and_checkpoints_cut_short_say_so(tmp_path, stand_ins):
                           workers=0, log=lambda m: None)
 
 
+def _corrupt_pixels(path: Path) -> None:
+    """Scramble a PNG's pixel data (its IDAT chunk) and keep its header and end: the header check
+    passes and only decoding finds it."""
+    b = bytearray(path.read_bytes())
+    i = b.find(b"IDAT")
+    for k in range(i + 20, i + 60):
+        b[k] ^= 0x5A
+    path.write_bytes(bytes(b))
+    assert cv2.imread(str(path)) is None and D.imagefiles.stored_size(path) == (H, W)
+
+
 def test_a_bad_image_found_by_a_loader_worker_is_a_one_line_error(tmp_path, stand_ins):
     data = write_coco_folder(tmp_path / "scene", 3)
     bad = data / "left" / "frame_0001.png"
-    bad.write_bytes(bad.read_bytes()[:300])
+    _corrupt_pixels(bad)
     with pytest.raises(PhenoError) as exc:
         T.train_detector(data, tmp_path / "d.pt", epochs=1, batch_size=3, val_fraction=0, device="cpu",
                          progress=False, workers=1, log=lambda m: None)
@@ -896,3 +907,57 @@ def test_label_does_not_apply_to_mask_pngs(tmp_path):
     write_png(tmp_path / "t" / "masks" / "a.png", mask)
     with pytest.raises(PhenoError, match="mask PNGs have no labels.*--colour"):
         D.find_records(tmp_path / "t", label="trunk")
+
+
+def test_labels_are_checked_before_the_first_epoch(tmp_path, stand_ins):
+    data = write_coco_folder(tmp_path / "scene", 3)
+    path = data / "truth" / "coco.json"
+    coco = json.loads(path.read_text())
+    coco["images"][2].update(width=W + 4)                             # the last image, stated 4 px too wide
+    path.write_text(json.dumps(coco))
+    with pytest.raises(PhenoError, match=f"coco.json: says image 'frame_0002.png' is {W + 4}×{H} but the file is {W}×{H}"):
+        T.train_detector(data, tmp_path / "d.pt", epochs=1, batch_size=1, val_fraction=0, device="cpu",
+                         progress=False, workers=0, log=lambda m: None)
+    assert not (tmp_path / "d.pt").exists() and not (tmp_path / "d.pt.ckpt").exists() and stand_ins == []
+
+
+def test_the_header_check_finds_what_loading_would_refuse(tmp_path):
+    data = write_coco_folder(tmp_path / "scene", 2)
+    recs = D.find_records(data).records
+    D.check_records(recs)                                              # a good data set passes
+    png = data / "left" / "frame_0000.png"
+    whole = png.read_bytes()
+    png.write_bytes(whole[: len(whole) // 2])
+    with pytest.raises(PhenoError, match="frame_0000.png: image is cut short .a truncated PNG"):
+        D.check_records(recs)
+    with pytest.raises(PhenoError, match="frame_0000.png: truncated PNG"):
+        recs[0].load()                                                 # the pipeline's reader says so too
+    png.write_bytes(whole + b"\0" * 8)                                 # bytes after the end are allowed
+    D.check_records(recs)
+    ok, enc = cv2.imencode(".jpg", stalk_image([(20, 10, 30, 80)]))
+    jpg = data / "left" / "frame_0000.jpg"
+    jpg.write_bytes(enc.tobytes()[:-400])
+    recs[0].image_path = jpg
+    with pytest.raises(PhenoError, match="frame_0000.jpg: image is cut short .a truncated JPEG"):
+        D.check_records(recs)
+    recs[0].image_path = png
+    png.unlink()
+    with pytest.raises(PhenoError, match="frame_0000.png: image does not exist"):
+        D.check_records(recs)
+    png.write_bytes(whole)
+    # an RLE of another size (the second image's first stalk is an RLE)
+    det, has = recs[1].shapes[0]
+    assert det.rle is not None and has
+    det.rle["size"] = [H + 1, W]
+    with pytest.raises(PhenoError, match=f"coco.json: an RLE mask of 'frame_0001.png' has size \\[{H + 1}, {W}\\]"):
+        D.check_records(recs)
+
+
+def test_the_header_check_compares_a_mask_png_with_its_image(tmp_path):
+    mask = np.zeros((H, W + 2, 3), np.uint8)
+    mask[5:90, 10:20] = (128, 0, 0)
+    write_png(tmp_path / "t" / "images" / "a.png", stalk_image([(10, 5, 20, 90)]))
+    write_png(tmp_path / "t" / "masks" / "a.png", mask)
+    recs = D.find_records(tmp_path / "t").records
+    with pytest.raises(PhenoError, match=f"masks/a.png: mask is {W + 2}×{H} but its image 'a.png' is {W}×{H}"):
+        D.check_records(recs)

@@ -196,10 +196,27 @@ class Record:
             return _decode_b64_image(self.image_data, self.source)
         return read_image(self.image_path)
 
-    def load(self, masks: bool = True) -> dict:
-        """The sample (see the module's docstring); ``masks=False`` leaves ``masks`` None (faster)."""
-        image = self.read_pixels()
-        h, w = image.shape[:2]
+    def check(self) -> None:
+        """What :meth:`load` would refuse, found from file headers without decoding: an image that is
+        missing or cut short, a size other than the annotation states, a mask PNG or RLE of another
+        size. PhenoError naming the file; a check the header cannot make is left to :meth:`load`."""
+        if self.fmt == "labelme" and not self.image_path.is_file() and self.image_data:
+            return                                  # the embedded image: checked when decoded
+        _check_file(self.image_path, "image")
+        size = imagefiles.stored_size(self.image_path)
+        if size is None:
+            return
+        self._check_size(*size)
+        if self.fmt == "masks":
+            _check_file(self.source, "mask")
+            msize = imagefiles.stored_size(self.source)
+            if msize is not None and msize != size:
+                raise self._mask_size_error(msize, size)
+        for det, has_mask in self.shapes:
+            if has_mask:
+                self._check_rle(det, *size)
+
+    def _check_size(self, h: int, w: int) -> None:
         if self.size is not None and tuple(self.size) != (h, w):
             hint = ""
             if self.image_path.is_file() and _exif_turned(self.image_path, self.size):
@@ -207,6 +224,21 @@ class Record:
                         "cameras write them: save the image turned, without the orientation tag")
             raise PhenoError(self.source, f"says image '{self.image_path.name}' is {self.size[1]}×{self.size[0]} "
                                           f"but the file is {w}×{h}{hint}")
+
+    def _check_rle(self, det: Detection, h: int, w: int) -> None:
+        if det.rle is not None and tuple(det.rle.get("size", (h, w))) != (h, w):
+            raise PhenoError(self.source, f"an RLE mask of '{self.image_path.name}' has size "
+                                          f"{det.rle.get('size')} but the image is {h}×{w} (H×W)")
+
+    def _mask_size_error(self, mask_hw, image_hw) -> PhenoError:
+        return PhenoError(self.source, f"mask is {mask_hw[1]}×{mask_hw[0]} but its image "
+                                       f"'{self.image_path.name}' is {image_hw[1]}×{image_hw[0]}")
+
+    def load(self, masks: bool = True) -> dict:
+        """The sample (see the module's docstring); ``masks=False`` leaves ``masks`` None (faster)."""
+        image = self.read_pixels()
+        h, w = image.shape[:2]
+        self._check_size(h, w)
         if self.fmt == "masks":
             sample = self._load_mask_png(image)
             if not masks:
@@ -220,9 +252,7 @@ class Record:
             if not want_masks:
                 continue
             if has_mask:
-                if det.rle is not None and tuple(det.rle.get("size", (h, w))) != (h, w):
-                    raise PhenoError(self.source, f"an RLE mask of '{self.image_path.name}' has size "
-                                                  f"{det.rle.get('size')} but the image is {h}×{w} (H×W)")
+                self._check_rle(det, h, w)
                 masks.append(instance_mask(det, h, w))
             else:
                 masks.append(box_mask(boxes[-1], h, w))
@@ -233,8 +263,7 @@ class Record:
         h, w = image.shape[:2]
         raw = read_mask(self.source)
         if raw.shape[:2] != (h, w):
-            raise PhenoError(self.source, f"mask is {raw.shape[1]}×{raw.shape[0]} but its image "
-                                          f"'{self.image_path.name}' is {w}×{h}")
+            raise self._mask_size_error(raw.shape[:2], (h, w))
         colour = self.colour if self.colour is not None else _single_colour(raw, self.source)
         fg = (np.abs(raw.astype(np.int16) - np.array(colour, np.int16)) <= self.tolerance).all(axis=2)
         if self.colour_found_in is not None and (raw.any(axis=2) & ~fg).any():
@@ -680,6 +709,31 @@ def _check_unique(records: list[Record]) -> None:
         if r.name in seen:
             raise PhenoError(r.source, f"lists image '{r.name}' that {seen[r.name].source} lists too")
         seen[r.name] = r
+
+
+def _check_file(path: Path, what: str) -> None:
+    """PhenoError for a file that is missing, unreadable or cut short (a JPEG or PNG without its end)."""
+    try:
+        data = path.read_bytes()
+    except FileNotFoundError:
+        raise PhenoError(path, f"{what} does not exist") from None
+    except OSError as e:
+        raise PhenoError(path, f"cannot read {what}: {e.strerror or e}") from None
+    if not data:
+        raise PhenoError(path, f"{what} is empty")
+    if not imagefiles.file_is_complete(data):
+        fmt = "JPEG" if data[:2] == b"\xff\xd8" else "PNG"
+        raise PhenoError(path, f"{what} is cut short (a truncated {fmt})")
+
+
+def check_records(records: list[Record], progress: bool = False) -> None:
+    """:meth:`Record.check` on every record, so that a bad label stops a training run before its
+    first epoch rather than hours into it. PhenoError naming the first bad file."""
+    from tqdm import tqdm
+
+    for r in tqdm(records, desc="checking labels", unit="image", disable=not progress, leave=False):
+        if hasattr(r, "check"):
+            r.check()
 
 
 def load_samples(data, **kw) -> list[dict]:

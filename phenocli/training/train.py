@@ -59,8 +59,8 @@ from .. import __version__
 from ..atomic import atomic_write
 from ..errors import PhenoError
 from . import engine
-from .datasets import (MAX_SNIP_SIDE, DetectionDataset, SnipDataset, detection_collate, find_records, snip_collate,
-                       snips_of, split)
+from .datasets import (MAX_SNIP_SIDE, DetectionDataset, SnipDataset, check_records, detection_collate, find_records,
+                       snip_collate, snips_of, split)
 from .transforms import FieldAugment, SnipAugment
 
 CHECKPOINT_VERSION = 1
@@ -294,6 +294,7 @@ def _train(kind: str, data, out, *, epochs, batch_size, lr, device, resume, val_
                       crowd=settings.get("crowd", False))
     for note in ds.notes:
         log(f"note: {note}")
+    check_records(ds.records, progress)
     train_recs, val_recs = split(ds.records, settings["val_fraction"], settings["seed"])
     if not val_recs:
         log("note: no validation images (one image, or val_fraction 0): validating on the training images")
