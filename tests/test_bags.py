@@ -767,3 +767,25 @@ def test_a_rerun_on_an_unchanged_bag_does_not_read_it_again(tmp_path, monkeypatc
     (tmp_path / "plots.csv").write_text("plot_id,start_m,end_m\nP1,0,1\n")           # plots added beside it
     extract(p, tmp_path / "out", ExtractOptions(every=2))
     assert len(opened) == 4 and (tmp_path / "out" / "plots.csv").is_file()
+
+
+def test_damage_met_only_by_the_positions_pass_is_reported(tmp_path, monkeypatch):
+    """An indexed bag is read one topic at a time; damage in a stretch only the odometry pass reads
+    (simulated: that pass stops half-way and sets the damage) is a note, not lost."""
+    fr = frames(6)
+    odo = [(f.stamp_ns, 0.1 * i, 0.0) for i, f in enumerate(fr)]
+    p = write_stereo_bag(tmp_path / "m", fr, storage="mcap", cameras=cameras(), odometry=odo)
+    real = Bag.messages
+
+    def messages(self, topics=None, start_ns=None, end_ns=None):
+        odometry_pass = topics is not None and list(topics) == ["/odom"]
+        for k, m in enumerate(real(self, topics, start_ns, end_ns)):
+            if odometry_pass and k == 3:
+                self.damage = "damaged storage (simulated)"
+                return
+            yield m
+
+    monkeypatch.setattr(Bag, "messages", messages)
+    res = extract(p, tmp_path / "out", ExtractOptions(position="odometry"))
+    assert res.frames == len(fr) and res.damage is None
+    assert "odometry: reading /odom stopped, damaged storage (simulated): positions after it are missing" in res.notes

@@ -151,8 +151,11 @@ def _camera_infos(bag: Bag, topics: dict[str, str | None], notes: list[str] | No
             found[side] = msg
         if len(found) == len(by_topic):
             break
-    if bad and notes is not None:
-        notes.append(f"{bad} CameraInfo message(s) could not be decoded and were skipped")
+    if notes is not None:
+        if bad:
+            notes.append(f"{bad} CameraInfo message(s) could not be decoded and were skipped")
+        if bag.damage:
+            notes.append(f"CameraInfo: reading stopped, {bag.damage}")
     return {**first, **found}
 
 
@@ -216,6 +219,8 @@ def _track(bag: Bag, opts: ExtractOptions, res: ExtractResult):
             if bad:
                 res.notes.append(f"{source}: {len(bad)} message(s) on {topics[source]} could not be decoded "
                                  "and were skipped")
+            if bag.damage:      # an indexed bag's pass over one topic can meet damage the image pass skips
+                res.notes.append(f"{source}: reading {topics[source]} stopped, {bag.damage}: positions after it are missing")
         if len(track.stamps_ns) >= 2:
             return track, source
         res.notes.append(f"{source}: fewer than two usable samples")
@@ -548,6 +553,8 @@ def extract(bag_path: Path | str, out: Path | str, opts: ExtractOptions | None =
             bar.n = info.size_bytes
             bar.close()
         res.damage = bag.damage or next((n for n in info.notes if n.startswith("damaged")), None)
+        if res.damage:      # the same damage met by an earlier pass is reported once, as the damage
+            res.notes = [n for n in res.notes if res.damage not in n]
 
     removed = _remove_unselected(out, {name for name, _ in kept})
     if removed:
