@@ -12,7 +12,8 @@ camera, the baseline ``B`` in metres, and (when the images are raw) the maps tha
 Accepted inputs (a directory, or the path of a file in it):
 
 (a) ``ros_camera_info``: ``left.yaml`` + ``right.yaml`` (or ``.yml``) as written by the ROS
-    ``camera_calibration`` tool (K, D, R = rectification_matrix, P = projection_matrix).
+    ``camera_calibration`` tool (K, D, R = rectification_matrix, P = projection_matrix), or a
+    CameraInfo message as ``rostopic echo`` / ``ros2 topic echo`` prints it.
 (b) ``opencv_stereo``: ``stereo.yaml/.yml/.xml`` written by ``cv2.FileStorage`` with
     ``M1 D1 M2 D2 R T`` and optionally ``R1 R2 P1 P2 Q`` and the image size.
 (c) ``rectified``: a minimal YAML ``fx fy cx cy baseline_m`` (optionally ``image_width``,
@@ -51,8 +52,12 @@ _SINGLE_FILE_NAMES = ("stereo.yaml", "stereo.yml", "stereo.xml", "calib.yaml", "
 
 # Units OpenCV calibrations are commonly written in: T is in the unit of the board's square size.
 _UNIT_TO_M = {"m": 1.0, "cm": 0.01, "mm": 0.001}
-# A stereo baseline over 5 m is implausible, so |T| > 5 without units means T is not in metres.
-_MAX_UNITLESS_T = 5.0
+# A field stereo head's baseline is well under 1 m, so |T| > 1 without units is most likely in cm,
+# mm or board squares (OpenCV's sample calibrates with squareSize 1): refuse to guess.
+_MAX_UNITLESS_T = 1.0
+# Where a principal point may lie, as fractions of the image's width and height, for a file
+# without an image size to be taken for the frames' resolution.
+_CENTRE_BAND = (0.3, 0.7)
 
 _DISTORTION_COUNTS = (4, 5, 8, 12, 14)  # what OpenCV's pinhole model accepts
 _SUPPORTED_DISTORTION_MODELS = ("plumb_bob", "rational_polynomial")
@@ -157,6 +162,7 @@ class StereoCalibration:
         with self._state["lock"]:
             if self.image_size is not None:  # another thread got here first
                 return self.fix_image_size((width, height))
+            self._check_principal_point(width, height)
             if self._pending is not None:
                 R, T, scale = self._pending
                 path = self.files[0] if self.files else None
@@ -169,6 +175,27 @@ class StereoCalibration:
                     _pending=None,
                 )
             self._set(image_size=(width, height))
+
+    def _check_principal_point(self, width: int, height: int) -> None:
+        """Refuse frames of another resolution than a file without an image size was made for.
+
+        Such a file cannot be checked against the frames' size, but its principal point can: real
+        lenses put it within a few per cent of the image centre, while a calibration made at twice
+        (or half) the frames' resolution puts it at their corner (or a quarter in). Its fx and cx
+        would then be wrong by that factor, and every depth and width with them, without a word.
+        """
+        K = self.K1 if self._pending is not None else None
+        cx, cy = (float(K[0, 2]), float(K[1, 2])) if K is not None else (self.cx, self.cy)
+        lo, hi = _CENTRE_BAND
+        if lo * width <= cx <= hi * width and lo * height <= cy <= hi * height:
+            return
+        raise PhenoError(
+            None,
+            f"the calibration's principal point ({cx:.1f}, {cy:.1f}) px fits images of about "
+            f"{2 * cx:.0f}x{2 * cy:.0f}, but the frames are {width}x{height} ({self._source()} gives no image "
+            "size): was it made at another resolution? Scale it to the frames, or add image_width/image_height "
+            "to the file if it is right",
+        )
 
     def rectify(self, left: np.ndarray, right: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Return the rectified (left, right) images, same size and dtype as the inputs.
@@ -311,8 +338,14 @@ def _load_file(path: Path) -> StereoCalibration:
 def _detect_form(path: Path, doc: dict[str, Any]) -> str:
     if "M1" in doc:
         return FORM_OPENCV
-    if "camera_matrix" in doc or "projection_matrix" in doc:
+    if "camera_matrix" in doc or "projection_matrix" in doc or _camera_info_message(doc) is not None:
         return FORM_ROS
+    if any(k in doc for k in ("P_rect_02", "P_rect_00")) or all(k in doc for k in ("P2", "P3", "Tr")):
+        raise PhenoError(
+            path,
+            "a KITTI calibration file is not read: write a calib.yaml with fx, fy, cx, cy from the left "
+            "camera's rectified P (P[0], P[5], P[2], P[6]) and baseline_m = (P_left[3] - P_right[3]) / fx",
+        )
     if "fx" in doc or "baseline_m" in doc:
         return FORM_RECTIFIED
     found = ", ".join(sorted(map(str, doc))[:12]) or "none"
@@ -358,8 +391,25 @@ class _RosCamera:
     P: np.ndarray
 
 
+def _camera_info_message(doc: dict[str, Any]) -> dict[str, Any] | None:
+    """A sensor_msgs/CameraInfo message as ``rostopic echo`` (K D R P) or ``ros2 topic echo``
+    (k d r p) prints it, in the keys of a camera_calibration file; None when ``doc`` is not one."""
+    def get(*names):
+        return next((doc[n] for n in names if n in doc), None)
+
+    K, P = get("K", "k"), get("P", "p")
+    if K is None or P is None or "width" not in doc or "height" not in doc:
+        return None
+    D, R = get("D", "d"), get("R", "r")
+    return {"image_width": doc["width"], "image_height": doc["height"], "camera_matrix": K,
+            "distortion_model": doc.get("distortion_model") or "plumb_bob",
+            "distortion_coefficients": [] if D is None else D,
+            "rectification_matrix": np.eye(3).ravel().tolist() if R is None else R, "projection_matrix": P}
+
+
 def _read_ros_camera(path: Path) -> _RosCamera:
     doc, data = _read_document(path)
+    doc = _camera_info_message(doc) or doc
     width = _positive_int(path, doc, "image_width")
     height = _positive_int(path, doc, "image_height")
     K = _camera_matrix(path, doc, "camera_matrix")
@@ -470,12 +520,15 @@ def _t_units_to_m(path: Path, doc: dict[str, Any], T: np.ndarray) -> float:
     """Metres per unit of T, from T_units (or units); refuses to guess when |T| > 5."""
     key = "T_units" if "T_units" in doc else "units" if "units" in doc else None
     if key is None:
+        near = [str(k) for k in doc if "unit" in str(k).lower()]
+        if near:   # a misspelt key would leave T taken as metres
+            raise PhenoError(path, f"has {near[0]!r}, which is not read: the unit of T is given as T_units (m, cm or mm)")
         norm = float(np.linalg.norm(T))
         if norm > _MAX_UNITLESS_T:
             raise PhenoError(
                 path,
-                f"T has length {norm:.4g} and no T_units: that would be a {norm:.4g} m baseline, so T is "
-                "probably in mm or cm; add T_units: mm (or cm, or m)",
+                f"T has length {norm:.4g} and no T_units: a {norm:.4g} m baseline is unlikely, so T is "
+                "probably in mm, cm or calibration-board squares; add T_units: mm (or cm, or m)",
             )
         return 1.0
     unit = doc[key]
@@ -603,6 +656,13 @@ def _read_document(path: Path) -> tuple[dict[str, Any], bytes]:
     if doc is None or doc == {}:
         raise PhenoError(path, "file is empty")
     if not isinstance(doc, dict):
+        if re.search(r"^\s*cam0\s*=", text, re.M):
+            raise PhenoError(
+                path,
+                "a Middlebury calib.txt is not read: write a calib.yaml with fx = fy = cam0[0,0], cx = cam0[0,2], "
+                "cy = cam0[1,2], baseline_m = baseline / 1000 and image_width/image_height = width/height "
+                "(a doffs other than 0 is not supported)",
+            )
         raise PhenoError(path, f"expected a mapping of keys at the top level, found a {type(doc).__name__}")
     return doc, data
 
@@ -610,6 +670,14 @@ def _read_document(path: Path) -> tuple[dict[str, Any], bytes]:
 def _read_yaml(path: Path, text: str) -> Any:
     try:
         return yaml.safe_load(text)
+    except yaml.composer.ComposerError as exc:
+        if "another document" not in str(exc):
+            raise PhenoError(path, f"unreadable YAML: {_one_line(exc.problem or str(exc))}") from None
+        # several documents: `rostopic echo` ends each message with '---'; the first is the file
+        try:
+            return next((d for d in yaml.safe_load_all(text) if d is not None), None)
+        except yaml.YAMLError as exc2:
+            raise PhenoError(path, f"unreadable YAML: {_one_line(str(exc2))}") from None
     except yaml.MarkedYAMLError as exc:
         mark = exc.problem_mark or exc.context_mark
         where = f" at line {mark.line + 1}" if mark is not None else ""

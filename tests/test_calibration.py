@@ -557,6 +557,16 @@ ERROR_CASES = {
     "opencv_T_two_elements": (broken_opencv(lambda v, rig: v.update(T=rig.T[:2])), "T has 2 elements, expected 3"),
     "opencv_T_in_mm_without_units": (broken_opencv(lambda v, rig: v.update(T=rig.T * 1000)), "add T_units: mm"),
     "opencv_bad_units": (broken_opencv(lambda v, rig: v.update(T_units="inch")), "T_units is 'inch'"),
+    "opencv_T_in_cm_without_units": (broken_opencv(lambda v, rig: v.update(T=rig.T * 75)), "T has length 4.501 and no T_units"),
+    "opencv_misspelt_units": (broken_opencv(lambda v, rig: v.update(T_unit="cm")), "has 'T_unit', which is not read"),
+    "kitti_calib": (text_file("calib.yaml", "P0: 7.07e+02 0 6.0e+02 0 0 7.07e+02 1.8e+02 0 0 0 1 0\n"
+                                            "P2: 7.07e+02 0 6.0e+02 4.5e+01 0 7.07e+02 1.8e+02 0 0 0 1 0\n"
+                                            "P3: 7.07e+02 0 6.0e+02 -3.3e+02 0 7.07e+02 1.8e+02 0 0 0 1 0\n"
+                                            "Tr: 1 0 0 0 0 1 0 0 0 0 1 0\n"), "a KITTI calibration file is not read"),
+    "middlebury_calib": (text_file("calib.txt", "cam0=[3997.684 0 1176.728; 0 3997.684 1011.728; 0 0 1]\n"
+                                                "cam1=[3997.684 0 1307.839; 0 3997.684 1011.728; 0 0 1]\n"
+                                                "doffs=131.111\nbaseline=193.001\nwidth=2964\nheight=1988\n"),
+                         "a Middlebury calib.txt is not read: write a calib.yaml with fx = fy = cam0[0,0]"),
     "opencv_missing_M2": (broken_opencv(lambda v, rig: v.pop("M2")), "missing key 'M2'"),
     "opencv_partial_rectification": (broken_opencv(partial_rectification), "has R1 P1 but not R2 P2"),
     "opencv_bad_distortion": (broken_opencv(lambda v, rig: v.update(D2=np.zeros((1, 3)))), "D2 has 3 elements"),
@@ -616,3 +626,47 @@ def test_an_opencv_file_saved_with_a_bom_reads_as_without(tmp_path, rig, suffix)
     bom.write_bytes(b"\xef\xbb\xbf" + plain.read_bytes())      # as Notepad saves UTF-8
     a, b = load_calibration(plain.parent), load_calibration(bom.parent)
     assert (a.fx, a.cx, a.baseline_m, a.image_size) == (b.fx, b.cx, b.baseline_m, b.image_size)
+
+
+def camera_info_echo(K, D, R, P, ros2: bool) -> str:
+    """A CameraInfo message as `rostopic echo -n1` (ROS 1: K D R P) or `ros2 topic echo --once`
+    (ROS 2: k d r p) prints it, '---' and all."""
+    key = str.lower if ros2 else str.upper
+    stamp = "  stamp:\n    sec: 5\n    nanosec: 0\n" if ros2 else "  seq: 7\n  stamp:\n    secs: 5\n    nsecs: 0\n"
+    lines = ["header:", stamp.rstrip("\n"), "  frame_id: cam", f"height: {H}", f"width: {W}",
+             "distortion_model: plumb_bob"]
+    for name, m in (("d", D), ("k", K), ("r", R), ("p", P)):
+        lines.append(f"{key(name)}: [{', '.join(repr(float(v)) for v in np.ravel(m))}]")
+    lines += ["binning_x: 0", "binning_y: 0", "roi:", "  x_offset: 0", "  y_offset: 0", "  height: 0", "  width: 0",
+              "  do_rectify: false", "---"]
+    return "\n".join(lines) + "\n"
+
+
+@pytest.mark.parametrize("ros2", [False, True])
+def test_a_camera_info_message_dump_reads_as_the_camera_calibration_pair(tmp_path, rig, ros2):
+    (tmp_path / "echo").mkdir()
+    (tmp_path / "echo" / "left.yaml").write_text(camera_info_echo(rig.K1, rig.D1, rig.R1, rig.P1, ros2))
+    (tmp_path / "echo" / "right.yaml").write_text(camera_info_echo(rig.K2, rig.D2, rig.R2, rig.P2, ros2))
+    got = load_calibration(tmp_path / "echo")
+    want = load_calibration(write_ros_pair(tmp_path / "pair", rig)[0].parent)
+    assert got.form == FORM_ROS and got.image_size == (W, H)
+    for name in ("fx", "fy", "cx", "cy", "baseline_m"):
+        assert getattr(got, name) == pytest.approx(getattr(want, name), abs=1e-6), name
+    np.testing.assert_allclose(got.P2, want.P2, atol=1e-4)
+
+
+@pytest.mark.parametrize("name", ["rectified_no_size", "opencv_no_size"])
+def test_a_file_without_a_size_refuses_frames_of_another_resolution(tmp_path, rig, name):
+    """Calibrated at 1280x720, frames recorded at 640x360: the principal point lies at the frames'
+    corner, so fx and cx would be twice too large; refused, while 1280x720 frames are taken."""
+    path = (write_rectified(tmp_path / "calib.yaml", rig, with_size=False) if name == "rectified_no_size"
+            else write_opencv(tmp_path / "stereo.yaml", rig, rectified=False, size_style=None))
+    small = np.zeros((H // 2, W // 2), np.uint8)
+    with pytest.raises(PhenoError, match=r"principal point \(6\d\d\.\d, 3\d\d\.\d\) px fits images of about "
+                                         r"1[23]\d\dx7\d\d, but the frames are 640x360") as err:
+        load_calibration(path).rectify(small, small)
+    assert str(path) in str(err.value) and "\n" not in str(err.value)
+    calib = load_calibration(path)
+    full = np.zeros((H, W), np.uint8)
+    calib.rectify(full, full)
+    assert calib.image_size == (W, H)
