@@ -53,6 +53,7 @@ class Discovery:
     skipped: list[Skipped] = field(default_factory=list)
     frames_csv: Path | None = None
     plots_csv: Path | None = None
+    notes: list[str] = field(default_factory=list)   # files found and not used, which the run warns of
 
     def by_name(self) -> dict[str, Frame]:
         return {f.name: f for f in self.frames}
@@ -138,6 +139,30 @@ def _images_in(folder: Path, skipped: list | None = None) -> dict[str, Path]:
     return _files_in(folder, IMAGE_EXTS, skipped)
 
 
+def _folder(root: Path, name: str) -> Path:
+    """``root/name``, or the one folder whose name differs from it only in case (Left/, RIGHT/)."""
+    exact = root / name
+    if exact.is_dir():
+        return exact
+    near = [p for p in root.iterdir() if p.is_dir() and p.name.lower() == name] if root.is_dir() else []
+    return near[0] if len(near) == 1 else exact
+
+
+def _unused_files(folder: Path, exts, names: set[str], what: str, notes: list[str]) -> None:
+    """Notes for files in ``folder`` that no frame will read: another format, or no frame of their name."""
+    if not folder.is_dir():
+        return
+    files = [p for p in sorted(folder.iterdir()) if p.is_file() and not p.name.startswith(".")]
+    other = [p for p in files if p.suffix.lower() not in exts]
+    orphans = [p for p in files if p.suffix.lower() in exts and p.stem not in names]
+    if other:
+        notes.append(f"{folder}: {len(other)} file(s) in a format not read, e.g. {other[0].name} ({what} is read "
+                     f"from {', '.join(exts)}): those frames' {what} is not used")
+    if orphans:
+        notes.append(f"{folder}: {len(orphans)} file(s) match no frame, e.g. {orphans[0].name} (a frame's {what} "
+                     f"file is named after the frame: NAME{orphans[0].suffix} for left/NAME.png or NAME_left.png)")
+
+
 def discover(root: Path) -> Discovery:
     """Return the frames in ``root``; raise PhenoError if ``root`` is not a folder or holds no pair at all."""
     root = Path(root)
@@ -148,7 +173,7 @@ def discover(root: Path) -> Discovery:
     disc = Discovery(root=root)
     pairs: dict[str, tuple[Path, Path]] = {}
 
-    lefts, rights = _images_in(root / "left", disc.skipped), _images_in(root / "right", disc.skipped)
+    lefts, rights = _images_in(_folder(root, "left"), disc.skipped), _images_in(_folder(root, "right"), disc.skipped)
     ambiguous = {s.name for s in disc.skipped}
     lefts = {k: v for k, v in lefts.items() if k not in ambiguous}
     rights = {k: v for k, v in rights.items() if k not in ambiguous}
@@ -163,24 +188,30 @@ def discover(root: Path) -> Discovery:
 
     side = _images_in(root, disc.skipped)
     by_lower = {stem.lower(): p for stem, p in side.items()}
+    unsure = {s.name.lower() for s in disc.skipped if s.path.parent == root}   # two files of one stem: skipped above
     for stem, p in side.items():
         low = stem.lower()
         if low.endswith("_left"):
             name = stem[:-5]
             twin = by_lower.get(low[:-5] + "_right")
+            if twin is None and low[:-5] + "_right" in unsure:
+                continue                  # its right image is ambiguous, and said so
             if twin is None:
                 disc.skipped.append(Skipped(p, f"no right image {name}_right.*", name))
             elif name in pairs:
                 disc.skipped.append(Skipped(p, f"frame {name} is also in left/ and right/", name))
             else:
                 pairs[name] = (p, twin)
-        elif low.endswith("_right") and (low[:-6] + "_left") not in by_lower:
+        elif low.endswith("_right") and (low[:-6] + "_left") not in by_lower and (low[:-6] + "_left") not in unsure:
             disc.skipped.append(Skipped(p, f"no left image {stem[:-6]}_left.*", stem[:-6]))
 
     # listed once (a lookup per frame made discovery quadratic: minutes for 10 000 frames)
-    disps = _files_in(root / "disparity", DISPARITY_EXTS, disc.skipped, "disparity")
-    depths = _files_in(root / "depth", (".png",), disc.skipped, "depth")
-    unusable = {s.name for s in disc.skipped if s.path.parent in (root / "disparity", root / "depth")}
+    disp_dir, depth_dir = _folder(root, "disparity"), _folder(root, "depth")
+    disps = _files_in(disp_dir, DISPARITY_EXTS, disc.skipped, "disparity")
+    depths = _files_in(depth_dir, (".png",), disc.skipped, "depth")
+    _unused_files(disp_dir, DISPARITY_EXTS, set(pairs), "disparity", disc.notes)
+    _unused_files(depth_dir, (".png",), set(pairs), "depth", disc.notes)
+    unusable = {s.name for s in disc.skipped if s.path.parent in (disp_dir, depth_dir)}
     for name in sorted(pairs):
         if name in unusable:
             continue                      # its disparity or depth file is ambiguous or a broken link

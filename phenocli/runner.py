@@ -152,6 +152,8 @@ class Run:
             if unplaced:
                 self._warn(f"{self.disc.frames_csv}: no position for {len(unplaced)} frame(s), e.g. {unplaced[0]}: "
                            "they are counted per frame but not on the row")
+        for note in self.disc.notes:
+            self._warn(note)
         if self.plots is not None and not self.positions:
             self._warn(f"{self.disc.plots_csv}: ignored, because no frame has a position (frames.csv)")
         # the files each stage reads besides the outputs of earlier stages (pipeline.STAGE_INPUTS)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import importlib.util
+import math
 from pathlib import Path
 
 import cv2
@@ -12,8 +13,8 @@ import pytest
 from phenocli.disparity_io import (check_shape, read_depth_png, read_disparity,
                                    write_disparity_npy, write_pfm)
 from phenocli.errors import PhenoError
-from phenocli.stages.disparity import (DEFAULTS, compute_disparity, disparity_to_depth,
-                                       estimate_row_offset, validate_params)
+from phenocli.geometry import depth_from_disparity
+from phenocli.stages.disparity import DEFAULTS, compute_disparity, estimate_row_offset, validate_params
 
 REPO = Path(__file__).resolve().parents[1]
 IUHM = (REPO / ".." / "shared" / "data" / "stereo" / "iuhm_plant").resolve()
@@ -200,9 +201,25 @@ def test_validate_params_reports_every_problem():
 
 
 def test_disparity_to_depth():
-    z = disparity_to_depth(np.array([[69.3, 138.6, 0.0, np.nan, -1.0]], np.float32), 1155.0, 0.06)
+    z = depth_from_disparity(np.array([[69.3, 138.6, 0.0, np.nan, -1.0]], np.float32), 1155.0, 0.06)
     np.testing.assert_allclose(z[0, :2], [1.0, 0.5], rtol=1e-5)
     assert np.isnan(z[0, 2:]).all()
+    assert depth_from_disparity(69.3, 1155.0, 0.06) == pytest.approx(1.0)      # a lone number too
+    assert math.isnan(depth_from_disparity(0.0, 1155.0, 0.06))
+
+
+def test_a_right_minus_left_map_is_refused_and_invalid_codes_are_not(tmp_path):
+    rng = np.random.default_rng(0)
+    d = rng.uniform(20, 60, (40, 50)).astype(np.float32)
+    np.save(tmp_path / "neg.npy", -d)
+    with pytest.raises(PhenoError, match="neg.npy: 100% of the disparities are negative: a right-minus-left map"):
+        read_disparity(tmp_path / "neg.npy")
+    coded = d.copy()
+    coded[:, :30] = -1.0                                               # "no match" written as -1
+    np.save(tmp_path / "coded.npy", coded)
+    assert (read_disparity(tmp_path / "coded.npy") == coded).all()
+    np.save(tmp_path / "none.npy", np.full((40, 50), -16.0, np.float32))   # nothing matched at all
+    assert (read_disparity(tmp_path / "none.npy") == -16).all()
 
 
 # ----------------------------------------------------------------------------- file I/O

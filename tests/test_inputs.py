@@ -135,3 +135,29 @@ def test_ambiguous_and_broken_inputs_are_listed_not_dropped(tmp_path):
     why = {(s.name, s.path.name): s.reason for s in disc.skipped}
     assert "which one is meant" in why[("a", "a.jpg")]
     assert why[("c", "c.png")].startswith("broken link to")
+
+
+def test_folders_in_another_case_and_files_no_frame_reads(tmp_path):
+    for name in ("a", "b"):
+        touch(tmp_path / "Left" / f"{name}.png")                   # Left/ and RIGHT/, as some rigs write them
+        touch(tmp_path / "RIGHT" / f"{name}.png")
+    touch(tmp_path / "Disparity" / "a.npy")
+    touch(tmp_path / "Disparity" / "b.png")                         # a KITTI-style PNG: not read
+    touch(tmp_path / "Disparity" / "b_left.npy")                    # named after the left image, not the frame
+    d = discover(tmp_path)
+    assert [f.name for f in d.frames] == ["a", "b"] and d.skipped == []
+    assert d.by_name()["a"].disparity.name == "a.npy" and d.by_name()["b"].disparity is None
+    assert len(d.notes) == 2
+    assert "1 file(s) in a format not read, e.g. b.png" in d.notes[0]
+    assert "1 file(s) match no frame, e.g. b_left.npy" in d.notes[1]
+
+
+def test_an_ambiguous_side_by_side_twin_is_said_once(tmp_path):
+    touch(tmp_path / "b_left.png")
+    touch(tmp_path / "b_left.jpg")                                  # which left image?
+    touch(tmp_path / "b_right.png")
+    touch(tmp_path / "c_left.png")
+    touch(tmp_path / "c_right.png")
+    d = discover(tmp_path)
+    assert [f.name for f in d.frames] == ["c"]
+    assert [(s.path.name, "which one is meant" in s.reason) for s in d.skipped] == [("b_left.jpg", True)]

@@ -18,7 +18,7 @@ and SGBM lacks or does poorly:
 * optional correction of a residual vertical misalignment between the two images
   (imperfect rectification), estimated by phase correlation (row_offset='auto').
 
-Invalid pixels are NaN.  Depth follows from ``disparity_to_depth`` (Z = f * B / d).
+Invalid pixels are NaN.  Depth follows from ``phenocli.geometry.depth_from_disparity`` (Z = f * B / d).
 """
 
 from __future__ import annotations
@@ -405,11 +405,3 @@ def compute_disparity(left: np.ndarray, right: np.ndarray, params: dict | None =
         disp = _refine_subpixel(left, right, disp, p["subpixel_window"], p["subpixel_iterations"])
     return disp
 
-
-def disparity_to_depth(disparity: np.ndarray, fx: float, baseline_m: float) -> np.ndarray:
-    """Depth in metres, Z = fx * baseline / d (fx in px, baseline in m); NaN where d <= 0 or NaN."""
-    d = np.asarray(disparity, dtype=np.float32)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        z = np.float32(fx * baseline_m) / d
-    z[~(d > 0)] = np.nan
-    return z
