@@ -174,9 +174,9 @@ def width(input: Path = InputArg, out: Path = OutOpt, detections: Optional[Path]
     """Stalk widths in mm at a set height (pipeline: disparity → detect → segment → width → count)."""
     extra = _model_overrides(detector, segmenter, rotate90)
     if height_cm is not None:
-        extra.append(("width", "height_cm", height_cm))
+        extra.append(_option_override("--height-cm", "width", "height_cm", height_cm))
     if method is not None:
-        extra.append(("width", "method", method))
+        extra.append(_option_override("--method", "width", "method", method))
     _run(str(config) if config else str(shipped("width")), input, out, calib, detections, set, force, dry_run, overlays, quiet, extra, bag_opts=_bag_options(calib, left, right, start, end, every, min_travel_m, quiet,
                                                    tolerance_s=tolerance, position=position, base_frame=base_frame))
 
@@ -194,9 +194,20 @@ def count(input: Path = InputArg, out: Path = OutOpt, detections: Optional[Path]
     """Stalks per frame, per metre of row and per plot (pipeline: disparity → detect → segment → width (locate) → count)."""
     extra = _model_overrides(detector, segmenter, rotate90)
     if merge_tol_m is not None:
-        extra.append(("count", "merge_tol_m", merge_tol_m))
+        extra.append(_option_override("--merge-tol-m", "count", "merge_tol_m", merge_tol_m))
     _run(str(config) if config else str(shipped("count")), input, out, calib, detections, set, force, dry_run, overlays, quiet, extra, bag_opts=_bag_options(calib, left, right, start, end, every, min_travel_m, quiet,
                                                    tolerance_s=tolerance, position=position, base_frame=base_frame))
+
+
+def _option_override(option: str, stage: str, param: str, value) -> tuple[str, str, object]:
+    """An option's setting as a pipeline override, checked by the stage's own rules first so that a
+    bad value is blamed on the option the user typed (not on --set or the pipeline file)."""
+    from .pipeline import STAGES
+    spec = STAGES[stage]
+    problems = [e for e in spec.validate({**spec.defaults, param: value}) if e.startswith(param)]
+    if problems:
+        _fatal(PhenoError(None, f"{option} {value}: {problems[0]}"))
+    return stage, param, value
 
 
 def _model_overrides(detector, segmenter, rotate90) -> list[tuple[str, str, object]]:

@@ -17,6 +17,7 @@ import copy
 import difflib
 import hashlib
 import json
+import re
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable
@@ -107,6 +108,15 @@ def _type_name(v) -> str:
     return {bool: "true/false", int: "a number", float: "a number", str: "text", dict: "a mapping"}.get(type(v), type(v).__name__)
 
 
+_EXPONENT = re.compile(r"[-+]?(\d+\.?\d*|\.\d+)[eE][-+]?\d+")
+
+
+def _yaml11_number(text: str) -> float | None:
+    """The number a YAML 1.2 reader sees in ``text`` that PyYAML (YAML 1.1) leaves as text: an
+    exponent without a dot (1e-2, 5E3); None for anything else."""
+    return float(text) if _EXPONENT.fullmatch(text.strip()) else None
+
+
 def _merge_checked(defaults: dict, given: dict, where: str, errors: list[str], words: dict | None = None) -> dict:
     out = copy.deepcopy(defaults)
     for key, val in given.items():
@@ -128,6 +138,10 @@ def _merge_checked(defaults: dict, given: dict, where: str, errors: list[str], w
             else:
                 out[key] = val
         elif isinstance(dv, (int, float)):
+            if isinstance(val, str) and _yaml11_number(val) is not None:
+                val = _yaml11_number(val)     # PyYAML reads YAML 1.1, where 1e-2 (no dot) is text
+                if isinstance(dv, int) and val.is_integer():
+                    val = int(val)
             if isinstance(val, bool) or not isinstance(val, (int, float)):
                 errors.append(f"{where}.{key}: must be a number, not {val!r}")
             else:
@@ -248,7 +262,6 @@ def pipeline_from_dict(doc, source: str, overrides=None) -> Pipeline:
         # a problem only a --set brought is the command line's, not the pipeline file's
         from_set = [e for e in errors if e not in file_errors]
         if from_set and len(from_set) == len(errors):
-            import re
             raise PhenoError(None, "invalid --set: " + "; ".join(re.sub(r"^(--set |stages\[\d+\]\.)", "", e)
                                                                  for e in from_set))
         raise PhenoError(source, "invalid pipeline:\n  " + "\n  ".join(
@@ -259,7 +272,6 @@ def pipeline_from_dict(doc, source: str, overrides=None) -> Pipeline:
 def _param_comments() -> dict[str, str]:
     """The one-line comments written beside each parameter in the stages' DEFAULTS, keyed by name."""
     import inspect
-    import re
     from .stages import ground as ground_stage
     found: dict[str, str] = {}
     for mod in (disparity_stage, detect_stage, segment_stage, width_stage, ground_stage, count_stage):

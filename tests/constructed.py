@@ -72,3 +72,43 @@ def write_input_folder(root, frames=("f0", "f1", "f2"), x_offsets=(0.0, 0.05, -0
     coco = root / "detections.json"
     coco.write_text(json.dumps({"images": images, "annotations": anns, "categories": [{"id": 1, "name": "stalk"}]}))
     return coco
+
+
+def traced_scene(lean_deg=0.0, pitch_deg=0.0, cam_h=0.3, depth_m=0.7, diameter_m=0.02, size=(960, 1280), f=1155.0,
+                 baseline_m=0.06):
+    """A round stalk standing on flat ground, ray-traced pixel by pixel: (disparity, mask, detection, cam).
+
+    The camera is ``cam_h`` m above the ground and pitched down by ``pitch_deg``; the stalk's foot lies
+    ``depth_m`` m ahead on the ground, and it leans ``lean_deg`` sideways (in the image plane of a
+    level camera). Every pixel's depth is where its viewing ray meets the cylinder or the ground, so
+    widths and heights are known exactly: the diameter across the stalk's own axis, the height along
+    the ground's normal.
+    """
+    h, w = size
+    cam = SimpleNamespace(fx=f, fy=f, cx=(w - 1) / 2, cy=(h - 1) / 2, baseline_m=baseline_m)
+    p = math.radians(pitch_deg)
+    R = np.array([[1, 0, 0], [0, math.cos(p), math.sin(p)], [0, -math.sin(p), math.cos(p)]])   # camera → level frame
+    v, u = np.mgrid[0:h, 0:w].astype(float)
+    rays = np.stack([(u - cam.cx) / cam.fx, (v - cam.cy) / cam.fy, np.ones_like(u)], -1)   # t along these is Z
+    wr = rays @ R.T
+    with np.errstate(divide="ignore"):
+        t_ground = np.where(wr[..., 1] > 0, cam_h / wr[..., 1], np.inf)
+    lean = math.radians(lean_deg)
+    a = np.array([math.sin(lean), -math.cos(lean), 0.0])        # the stalk's axis, up (level frame: Y down)
+    foot = np.array([0.0, cam_h, depth_m])
+    wp = wr - (wr @ a)[..., None] * a
+    fp = foot - (foot @ a) * a
+    A, B, C = (wp * wp).sum(-1), -2 * (wp @ fp), fp @ fp - (diameter_m / 2) ** 2
+    disc = B * B - 4 * A * C
+    with np.errstate(invalid="ignore"):       # rays that miss: inf · 0
+        t_stalk = np.where(disc >= 0, (-B - np.sqrt(np.maximum(disc, 0))) / (2 * A), np.inf)
+        above = ((t_stalk[..., None] * wr - foot) @ a) >= 0
+    t_stalk = np.where(above, t_stalk, np.inf)
+    mask = t_stalk < t_ground
+    t = np.minimum(t_ground, t_stalk)
+    t[t > 5] = np.nan
+    disp = (cam.fx * cam.baseline_m / t).astype(np.float32)
+    ys, xs = np.nonzero(mask)
+    det = Detection(1, float(xs.min()), float(ys.min()), float(xs.max() + 1), float(ys.max() + 1), 1.0)
+    det.rle = encode_rle(mask)
+    return disp, mask, det, cam

@@ -611,3 +611,14 @@ def test_a_calibration_without_size_takes_the_frames_common_size_not_the_first(f
     fail = pd.read_csv(out / "failures.csv")
     assert list(fail["frame"]) == ["a_preview"] and "is 320×300" in fail.loc[0, "problem"]
     assert len(pd.read_csv(out / "stalks.csv")) == 3
+
+
+@pytest.mark.parametrize("args, expected", [
+    (("width", "--height-cm", "-5"), "phenocli: --height-cm -5.0: height_cm must be between 0 and 500"),
+    (("width", "--method", "ray"), "phenocli: --method ray: method must be 'tangent' or 'paper', not 'ray'"),
+    (("count", "--merge-tol-m", "0"), "phenocli: --merge-tol-m 0.0: merge_tol_m must be > 0"),
+])
+def test_a_bad_option_is_blamed_on_the_option(folder, args, expected):
+    inp, coco, out = folder
+    r = invoke(args[0], inp, "-d", coco, "-o", out, "-q", *args[1:])
+    assert r.exit_code == 2 and r.output.strip() == expected and not out.exists()

@@ -93,3 +93,29 @@ def test_a_bad_set_is_blamed_on_the_command_line_not_the_shipped_file():
     with pytest.raises(PhenoError) as exc:
         load_pipeline("width", [parse_override("width.height_cm=abc")])
     assert exc.value.path is None and "invalid --set: width.height_cm: must be a number" in str(exc.value)
+
+
+def test_exponents_without_a_dot_are_numbers():
+    """PyYAML reads YAML 1.1, where 1e-2 is text; a setting takes it as the number it means."""
+    p = load_pipeline("width", [parse_override("width.ground.inlier_m=1e-2"), parse_override("disparity.p2=2E2")])
+    assert p.params("width")["ground"]["inlier_m"] == 0.01 and p.params("disparity")["p2"] == 200
+    assert isinstance(p.params("disparity")["p2"], int)
+    with pytest.raises(PhenoError, match="must be a number, not '1e'"):
+        load_pipeline("width", [parse_override("width.ground.inlier_m=1e")])
+
+
+@pytest.mark.parametrize("setting, expected", [
+    ("width.ground.inlier_m=-0.01", "ground.inlier_m must be > 0, not -0.01"),
+    ("width.ground.inlier_m=.nan", "ground.inlier_m must be a finite number"),
+    ("width.ground.max_tilt_deg=200", "ground.max_tilt_deg must be between 0 and 90, not 200"),
+    ("width.ground.max_depth_m=-1", "ground.max_depth_m must be > 0"),
+    ("width.ground.min_inliers=0", "ground.min_inliers must be a whole number >= 3, not 0"),
+    ("width.ground.max_points=2", "ground.max_points must be a whole number >= 3, not 2"),
+    ("width.ground.iterations=0", "ground.iterations must be a whole number >= 1"),
+    ("width.min_score=.nan", "min_score must be a finite number"),
+    ("width.occlusion_margin_px=-5", "occlusion_margin_px must be >= 0, not -5"),
+])
+def test_ground_and_width_settings_out_of_range_are_refused(setting, expected):
+    with pytest.raises(PhenoError) as exc:
+        load_pipeline("width", [parse_override(setting)])
+    assert expected in str(exc.value) and "\n" not in str(exc.value)

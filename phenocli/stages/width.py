@@ -75,10 +75,27 @@ def validate_params(p: dict) -> list[str]:
     if not (0 <= float(p.get("max_axis_angle_deg", -1)) <= 90):
         errs.append("max_axis_angle_deg must be between 0 and 90")
     g = p.get("ground", {})
-    for key, where in (("min_blob_px", p), ("iterations", g), ("min_inliers", g), ("max_points", g), ("seed", g)):
+    # a plane needs 3 points: fewer to sample from, or to accept, crashes RANSAC on every frame
+    for key, where, least in (("min_blob_px", p, 0), ("iterations", g, 1), ("min_inliers", g, 3),
+                              ("max_points", g, 3), ("seed", g, 0)):
         v = where.get(key)
-        if not isinstance(v, int) or isinstance(v, bool) or v < 0:
-            errs.append(f"{'ground.' if where is g else ''}{key} must be a whole number >= 0, not {v!r}")
+        if not isinstance(v, int) or isinstance(v, bool) or v < least:
+            errs.append(f"{'ground.' if where is g else ''}{key} must be a whole number >= {least}, not {v!r}")
+    for key, where, lo, hi in (("inlier_m", g, 0, None), ("max_depth_m", g, 0, None), ("max_tilt_deg", g, 0, 90),
+                               ("occlusion_margin_px", p, None, None), ("occlusion_margin_rel", p, None, None),
+                               ("reference_rows_cm", p, 0, None), ("min_score", p, None, None)):
+        name = f"{'ground.' if where is g else ''}{key}"
+        try:
+            v = float(where.get(key))
+        except (TypeError, ValueError):
+            errs.append(f"{name} must be a number, not {where.get(key)!r}")
+            continue
+        if not math.isfinite(v):
+            errs.append(f"{name} must be a finite number, not {v!r}")
+        elif lo is not None and not v > lo or hi is not None and not v < hi:
+            errs.append(f"{name} must be " + (f"between {lo} and {hi}" if hi is not None else f"> {lo}") + f", not {v!r}")
+        elif lo is None and key != "min_score" and v < 0:
+            errs.append(f"{name} must be >= 0, not {v!r}")
     if not 0 < float(p.get("min_valid_fraction", 0)) <= 1:
         errs.append("min_valid_fraction must be in (0, 1]")
     for key in ("min_width_share", "min_stalk_share"):
@@ -116,12 +133,13 @@ def _trimmed_line(x: np.ndarray, y: np.ndarray, min_points: int, floor: float = 
     return coef
 
 
-def _centre_column(region: np.ndarray, v_ref: float, reach_px: float, origin: tuple[int, int] = (0, 0)) -> float:
-    """Column of the stalk's axis at row ``v_ref``: a line through its rows' centres within ``reach_px``.
+def _centre_line(region: np.ndarray, v_ref: float, reach_px: float, origin: tuple[int, int] = (0, 0)):
+    """The stalk's centre line near row ``v_ref``: (coefficients of column = a·row + b, or None with
+    fewer than 8 rows, and the rows' centres), from its rows within ``reach_px`` (all rows if none).
 
     ``region`` is the window of the image whose top-left pixel is ``origin`` (x, y); rows and columns
     are the image's. Rows where a leaf hides one side have off-centre midpoints; they are few along
-    a stalk and the trimmed fit drops them, so the position does not depend on which part a frame
+    a stalk and the trimmed fit drops them, so the line does not depend on which part a frame
     happens to see.
     """
     ox, oy = origin
@@ -133,8 +151,7 @@ def _centre_column(region: np.ndarray, v_ref: float, reach_px: float, origin: tu
     first = sub.argmax(axis=1)
     last = sub.shape[1] - 1 - sub[:, ::-1].argmax(axis=1)
     centres = 0.5 * (first + last + 2 * ox)
-    coef = _trimmed_line((rows + oy).astype(float), centres, min_points=8)
-    return float(np.polyval(coef, v_ref)) if coef is not None else float(np.median(centres))
+    return _trimmed_line((rows + oy).astype(float), centres, min_points=8), centres
 
 
 def _row_medians(values: np.ndarray, use: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -163,6 +180,33 @@ def _disparity_profile(disparity: np.ndarray, region: np.ndarray, min_rows: int 
     if len(rows) < min_rows:
         return None
     return _trimmed_line((rows + row0).astype(float), meds[rows].astype(float), min_rows)
+
+
+def _row_depths(profile, v: np.ndarray, z: float, cam) -> np.ndarray:
+    """Depth (m) of the stalk at image rows ``v``, from its disparity profile; ``z`` where there is
+    none, or where the line gives no positive disparity."""
+    if profile is None:
+        return np.full(len(v), z)
+    d = np.polyval(profile, v)
+    with np.errstate(divide="ignore"):
+        return np.where(d > 0, cam.fx * cam.baseline_m / np.where(d > 0, d, 1.0), z)
+
+
+def _stalk_axis(centre, slope: float | None, length_px: float, profile, d_ax: float, cam) -> np.ndarray | None:
+    """Unit direction (camera frame) of the stalk's axis at a width axis centred at ``centre`` (px):
+    two points on its centre line (``slope`` columns per row) a little above and below, at the
+    depths its disparity profile gives there. None without a slope."""
+    if slope is None:
+        return None
+    k = 0.5 * length_px + 5.0
+    pts = []
+    for dv in (-k, k):
+        u, v = centre[0] + slope * dv, centre[1] + dv
+        zz = float(_row_depths(profile, np.array([v]), cam.fx * cam.baseline_m / d_ax, cam)[0])
+        pts.append(point_at_depth(u, v, zz, cam.fx, cam.fy, cam.cx, cam.cy))
+    axis = pts[1] - pts[0]
+    n = float(np.linalg.norm(axis))
+    return axis / n if n > 0 else None
 
 
 def _full_width_px(region: np.ndarray, band: np.ndarray, p: dict, z: float, cam) -> float:
@@ -283,10 +327,14 @@ def measure_stalk(det: Detection, mask: np.ndarray | None, disparity: np.ndarray
     z = cam.fx * cam.baseline_m / d_all
     row["depth_m"] = z
 
+    profile = _disparity_profile(disp, region, row0=y0)
     band = region
     if plane is not None:
         v = np.arange(h, dtype=float)
-        pts = np.stack([np.full(h, (u_mid - cam.cx) * z / cam.fx), (v - cam.cy) * z / cam.fy, np.full(h, z)], axis=1)
+        # each row at the stalk's own depth there: seen by a pitched camera, a stalk's depth changes
+        # along it, and one depth for all rows would put the band centimetres off the set height
+        zv = _row_depths(profile, v, z, cam)
+        pts = np.stack([(u_mid - cam.cx) * zv / cam.fx, (v - cam.cy) * zv / cam.fy, zv], axis=1)
         heights_cm = plane.height_m(pts) * 100.0
         rows_in = np.abs(heights_cm - p["height_cm"]) <= p["height_tol_cm"]
         band = region & rows_in[y0:y1, None]
@@ -295,7 +343,8 @@ def measure_stalk(det: Detection, mask: np.ndarray | None, disparity: np.ndarray
         v_ref = float(band_rows.mean()) if band_rows.size else float(np.median(ys))
     else:
         v_ref = float(np.median(ys))
-    u_ref = _centre_column(region, v_ref, 0.15 * cam.fy / z, (x0, y0)) if mask is not None else u_mid
+    line, centres = _centre_line(region, v_ref, 0.15 * cam.fy / z, (x0, y0)) if mask is not None else (None, None)
+    u_ref = (float(np.polyval(line, v_ref)) if line is not None else float(np.median(centres))) if mask is not None else u_mid
     row["x_m"] = float(point_at_depth(u_ref, v_ref, z, cam.fx, cam.fy, cam.cx, cam.cy)[0])
 
     if not has_mask:
@@ -310,13 +359,16 @@ def measure_stalk(det: Detection, mask: np.ndarray | None, disparity: np.ndarray
     axes = [a for a in minor_axes(band, p["min_blob_px"], offset=(x0, y0)) if a.angle_deg <= p["max_axis_angle_deg"]]
     row["n_axes"] = len(axes)
     if not axes:
-        row["status"] = "no_valid_axis"
+        # a band the image's top or bottom edge cuts short is a sliver whose short side is vertical:
+        # the stalk leaves the picture at the set height
+        cut = plane is not None and (rows_in[0] or rows_in[-1])
+        row["status"] = "not_visible_at_height" if cut else "no_valid_axis"
         return row
     up = np.asarray(plane.normal) if plane is not None else None
     # shorter axes are partial views: narrower than the stalk nearby, or a sliver of its whole mask
     min_len_px = max(p["min_width_share"] * _full_width_px(region, band, p, z, cam),
                      p["min_stalk_share"] * _stalk_width_px(region))
-    profile = _disparity_profile(disp, region, row0=y0)
+    slope = float(line[0]) if line is not None else None      # the stalk's lean in the image, columns per row
     best = None
     for a in axes:
         if a.length_px < min_len_px:
@@ -338,7 +390,11 @@ def measure_stalk(det: Detection, mask: np.ndarray | None, disparity: np.ndarray
         if any(_occluded_end(a, e, d_ax, disparity, labels, own_label, margin) for e in (0, 1)):
             continue
         z_ax = cam.fx * cam.baseline_m / d_ax
-        w_tan = width_tangent((a.x1, a.y1), (a.x2, a.y2), z_ax, cam.fx, cam.fy, cam.cx, cam.cy, up)
+        # the rays are compared across the stalk's own axis: across the vertical, a stalk leaning
+        # 20° in the image would lose 6 % of its width (cos 20°)
+        axis = _stalk_axis(a.centre, slope, a.length_px, profile, d_ax, cam)
+        w_tan = width_tangent((a.x1, a.y1), (a.x2, a.y2), z_ax, cam.fx, cam.fy, cam.cx, cam.cy,
+                              axis if axis is not None else up)
         w_pap = width_paper(a.length_px, z_ax, cam.fx)
         chosen = w_tan if p["method"] == "tangent" else w_pap
         if best is None or chosen > best[0]:
