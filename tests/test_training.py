@@ -961,3 +961,48 @@ def test_the_header_check_compares_a_mask_png_with_its_image(tmp_path):
     recs = D.find_records(tmp_path / "t").records
     with pytest.raises(PhenoError, match=f"masks/a.png: mask is {W + 2}×{H} but its image 'a.png' is {W}×{H}"):
         D.check_records(recs)
+
+
+def test_large_images_are_read_scaled_down_with_their_boxes_and_masks(tmp_path):
+    """max_short_side 48 on 128×96 labels: image, boxes and masks at half size, each mask the stalk's
+    own (polygon and RLE alike); without it, everything at full size."""
+    data = write_coco_folder(tmp_path / "scene", 2)
+    full = [r.load() for r in D.find_records(data).records]
+    half = [r.load(max_short_side=48) for r in D.find_records(data).records]
+    for f, s in zip(full, half):
+        assert f["image"].shape == (H, W, 3) and s["image"].shape == (H // 2, W // 2, 3)
+        np.testing.assert_allclose(s["boxes"], f["boxes"] / 2)
+        assert s["masks"].shape == (len(f["boxes"]), H // 2, W // 2)
+        for k, b in enumerate(s["boxes"]):                    # every mask fills its own (even) box
+            x1, y1, x2, y2 = (int(v) for v in b)
+            assert s["masks"][k].sum() == (x2 - x1) * (y2 - y1) and s["masks"][k, y1:y2, x1:x2].all()
+    mask = np.zeros((H, W, 3), np.uint8)
+    mask[10:90, 20:30] = (128, 0, 0)
+    write_png(tmp_path / "t" / "images" / "a.png", stalk_image([(20, 10, 30, 90)]))
+    write_png(tmp_path / "t" / "masks" / "a.png", mask)
+    s = D.find_records(tmp_path / "t").records[0].load(max_short_side=48)
+    np.testing.assert_array_equal(s["boxes"], [[10, 5, 15, 45]])
+    assert s["masks"].shape == (1, H // 2, W // 2) and s["masks"][0].sum() == 5 * 40
+
+
+def test_snips_from_records_equal_snips_from_loaded_samples(tmp_path):
+    """Records give the segmenter's snips one mask at a time; they are the snips of the whole sample."""
+    data = write_coco_folder(tmp_path / "scene", 3)
+    mask = np.zeros((H, W, 3), np.uint8)
+    mask[5:90, 10:20] = (128, 0, 0)
+    mask[20:60, 70:74] = (128, 0, 0)
+    write_png(tmp_path / "t" / "images" / "a.png", stalk_image([(10, 5, 20, 90), (70, 20, 74, 60)]))
+    write_png(tmp_path / "t" / "masks" / "a.png", mask)
+    recs = D.find_records(data).records + D.find_records(tmp_path / "t").records
+    for r in recs:
+        lazy, whole = D.snips_of(r), D.snips_of(r.load())
+        assert [s["name"] for s in lazy] == [s["name"] for s in whole] and lazy
+        for a, b in zip(lazy, whole):
+            assert a["window"] == b["window"]
+            np.testing.assert_array_equal(a["image"], b["image"])
+            np.testing.assert_array_equal(a["mask"], b["mask"])
+    ds_lazy, ds_whole = D.SnipDataset(recs), D.SnipDataset([r.load() for r in recs])
+    assert len(ds_lazy) == len(ds_whole) == 6
+    for i in range(len(ds_lazy)):
+        for a, b in zip(ds_lazy.snip(i), ds_whole.snip(i)):
+            np.testing.assert_array_equal(a, b)

@@ -130,6 +130,19 @@ def instance_mask(det: Detection, height: int, width: int) -> np.ndarray:
     return out
 
 
+def _scaled_mask(det: Detection, h: int, w: int, nh: int, nw: int) -> np.ndarray:
+    """The instance mask of ``det`` (labelled on an h×w image) drawn at nh×nw: polygons scaled
+    before they are drawn; an RLE decoded at its own size, then resized (one at a time)."""
+    if (nh, nw) == (h, w):
+        return instance_mask(det, h, w)
+    if det.polygons:
+        sx, sy = nw / w, nh / h
+        polys = [(np.asarray(p, float).reshape(-1, 2) * (sx, sy)).ravel().tolist() for p in det.polygons]
+        return instance_mask(Detection(det.det_id, 0, 0, 0, 0, 1.0, polys), nh, nw)
+    full = instance_mask(det, h, w)
+    return cv2.resize(full.astype(np.uint8), (nw, nh), interpolation=cv2.INTER_NEAREST_EXACT).astype(bool)
+
+
 def masks_to_boxes(masks: np.ndarray) -> np.ndarray:
     """Tight boxes (pixel edges, x2/y2 exclusive) of bool N×H×W masks; an empty mask gives 0 0 0 0."""
     out = np.zeros((len(masks), 4), np.float32)
@@ -234,36 +247,47 @@ class Record:
         return PhenoError(self.source, f"mask is {mask_hw[1]}×{mask_hw[0]} but its image "
                                        f"'{self.image_path.name}' is {image_hw[1]}×{image_hw[0]}")
 
-    def load(self, masks: bool = True) -> dict:
-        """The sample (see the module's docstring); ``masks=False`` leaves ``masks`` None (faster)."""
+    def load(self, masks: bool = True, max_short_side: int | None = None) -> dict:
+        """The sample (see the module's docstring); ``masks=False`` leaves ``masks`` None (faster).
+
+        ``max_short_side``: an image whose shorter side is longer is scaled down to it first, boxes
+        and masks with it, so that a 12-megapixel frame with a hundred outlined objects does not
+        take a gigabyte of masks (the detector scales every image down to its own size anyway).
+        """
         image = self.read_pixels()
         h, w = image.shape[:2]
         self._check_size(h, w)
+        scale = min(1.0, max_short_side / min(h, w)) if max_short_side else 1.0
+        nh, nw = (h, w) if scale == 1.0 else (max(1, round(h * scale)), max(1, round(w * scale)))
+        if (nh, nw) != (h, w):
+            image = cv2.resize(image, (nw, nh), interpolation=cv2.INTER_AREA)
+        sx, sy = nw / w, nh / h
         if self.fmt == "masks":
-            sample = self._load_mask_png(image)
-            if not masks:
-                sample["masks"] = None
-            return sample
+            return self._load_mask_png(image, (h, w), masks)
         want_masks = masks
         boxes, masks, has = [], [], []
         for det, has_mask in self.shapes:
-            boxes.append((det.x1, det.y1, det.x2, det.y2))
+            boxes.append((det.x1 * sx, det.y1 * sy, det.x2 * sx, det.y2 * sy))
             has.append(has_mask)
             if not want_masks:
                 continue
             if has_mask:
                 self._check_rle(det, h, w)
-                masks.append(instance_mask(det, h, w))
+                masks.append(_scaled_mask(det, h, w, nh, nw))
             else:
-                masks.append(box_mask(boxes[-1], h, w))
-        stack = np.array(masks, bool).reshape(-1, h, w) if want_masks else None
+                masks.append(box_mask(boxes[-1], nh, nw))
+        stack = np.array(masks, bool).reshape(-1, nh, nw) if want_masks else None
         return make_sample(self.name, image, boxes, stack, has)
 
-    def _load_mask_png(self, image: np.ndarray) -> dict:
-        h, w = image.shape[:2]
+    def _mask_labels(self, hw: tuple[int, int], stored: tuple[int, int]) -> tuple[np.ndarray, list[int]]:
+        """The objects of a mask-PNG pair as a label image of size ``hw`` (the image may be scaled
+        down from its ``stored`` H, W) and their labels in order (:func:`_component_labels`)."""
+        h, w = hw
         raw = read_mask(self.source)
-        if raw.shape[:2] != (h, w):
-            raise self._mask_size_error(raw.shape[:2], (h, w))
+        if raw.shape[:2] != tuple(stored):
+            raise self._mask_size_error(raw.shape[:2], stored)
+        if (h, w) != tuple(stored):   # nearest: a mask colour must not blend into another
+            raw = cv2.resize(raw, (w, h), interpolation=cv2.INTER_NEAREST_EXACT)
         colour = self.colour if self.colour is not None else _single_colour(raw, self.source)
         fg = (np.abs(raw.astype(np.int16) - np.array(colour, np.int16)) <= self.tolerance).all(axis=2)
         if self.colour_found_in is not None and (raw.any(axis=2) & ~fg).any():
@@ -272,29 +296,77 @@ class Record:
             raise PhenoError(self.source, f"mask has colour {','.join(map(str, other))} besides the "
                                           f"{','.join(map(str, colour))} of {self.colour_found_in.name}: say which "
                                           "one marks the object with --colour R,G,B")
-        masks = components(fg, self.min_area, self.merge_gap)
-        return make_sample(self.name, image, masks_to_boxes(masks), masks, np.ones(len(masks), bool))
+        area_scale = (h * w) / (stored[0] * stored[1])     # sizes in px are the stored image's
+        return _component_labels(fg, max(1, round(self.min_area * area_scale)),
+                                 round(self.merge_gap * area_scale ** 0.5))
+
+    def _load_mask_png(self, image: np.ndarray, stored: tuple[int, int], masks: bool = True) -> dict:
+        """The sample of a mask-PNG pair; ``image`` may be scaled down from its ``stored`` (H, W)."""
+        lab, ids = self._mask_labels(image.shape[:2], stored)
+        boxes = np.array([masks_to_boxes((lab == i)[None])[0] for i in ids], np.float32).reshape(-1, 4)
+        stack = np.array([lab == i for i in ids], bool).reshape(-1, *image.shape[:2]) if masks else None
+        return make_sample(self.name, image, boxes, stack, np.ones(len(ids), bool))
+
+    def outlined(self):
+        """(image, objects): the image as :meth:`load` gives it and an iterator of (k, box, mask) over
+        its outlined objects, ``k`` the object's index in the sample, each bool H×W mask made only
+        when it is reached. The segmenter's snips need one object's mask at a time, not a stack of
+        every object's full-size mask (a gigabyte for a hundred objects on a 12-megapixel image)."""
+        image = self.read_pixels()
+        h, w = image.shape[:2]
+        self._check_size(h, w)
+        if self.fmt == "masks":
+            lab, ids = self._mask_labels((h, w), (h, w))
+
+            def from_labels():
+                for k, i in enumerate(ids):
+                    m = lab == i
+                    yield k, masks_to_boxes(m[None])[0], m
+            return image, from_labels()
+        boxes = np.array([(d.x1, d.y1, d.x2, d.y2) for d, _ in self.shapes], np.float32).reshape(-1, 4)
+        boxes, keep = _clip_boxes(boxes, w, h)
+
+        def from_shapes():
+            for k, j in enumerate(keep):
+                det, has_mask = self.shapes[j]
+                if not has_mask:
+                    continue
+                self._check_rle(det, h, w)
+                m = instance_mask(det, h, w)
+                if m.any():                 # an outline with no pixel is no outline
+                    yield k, boxes[j], m
+        return image, from_shapes()
 
 
 def components(fg: np.ndarray, min_area: int, merge_gap: int = 0) -> np.ndarray:
     """The objects of bool H×W ``fg`` as bool N×H×W: its 8-connected components, pieces at most
     ``merge_gap`` px apart counted as one object, those of under ``min_area`` px of ``fg`` dropped.
     Each object's mask holds only ``fg`` pixels (the gaps between its pieces stay unmarked)."""
+    lab, ids = _component_labels(fg, min_area, merge_gap)
+    return np.array([lab == i for i in ids], bool).reshape(-1, *fg.shape)
+
+
+def _component_labels(fg: np.ndarray, min_area: int, merge_gap: int = 0) -> tuple[np.ndarray, list[int]]:
+    """The objects of :func:`components` as one label image (int H×W) and their labels, in order
+    (left to right, then top to bottom): each object's mask is ``lab == id``."""
     fg8 = fg.astype(np.uint8)
     grown = fg8
     if merge_gap > 0:
         # growing every piece by half the gap makes pieces within the gap touch
         r = (int(merge_gap) + 1) // 2
         grown = cv2.dilate(fg8, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1)))
-    n, lab, _, _ = cv2.connectedComponentsWithStats(grown, connectivity=8)
+    n, lab, stats, _ = cv2.connectedComponentsWithStats(grown, connectivity=8)
     lab = np.where(fg, lab, 0)
     areas = np.bincount(lab.ravel(), minlength=n)
     keep = [i for i in range(1, n) if areas[i] >= min_area]
-    objects = [lab == i for i in keep]
-    # order left to right, so instance order is stable and readable
-    firsts = [(int(np.argmax(m.any(axis=0))), int(np.argmax(m.any(axis=1)))) for m in objects]
-    order = sorted(range(len(objects)), key=lambda k: firsts[k])
-    return np.array([objects[k] for k in order], bool).reshape(-1, *fg.shape)
+    # order left to right, so instance order is stable and readable: the first column and row of
+    # each object's own pixels (not of its grown piece)
+    firsts = {}
+    for i in keep:
+        x, y, w, h = stats[i, :4]
+        sub = lab[y:y + h, x:x + w] == i
+        firsts[i] = (int(x + np.argmax(sub.any(axis=0))), int(y + np.argmax(sub.any(axis=1))))
+    return lab, sorted(keep, key=lambda i: firsts[i])
 
 
 def _single_colour(raw: np.ndarray, path: Path) -> tuple[int, int, int]:
@@ -795,14 +867,26 @@ def cut_snip(image: np.ndarray, box, pad: int = 4, mask: np.ndarray | None = Non
             "window": (x0, y0, x1, y1)}
 
 
-def snips_of(sample: dict, pad: int = 4) -> list[dict]:
-    """A snip per object that has an outline, each with that object's own mask (other objects in the
-    snip are background: the segmenter learns to find the stalk its box is about)."""
+def outlined_objects(item) -> tuple[str, np.ndarray, object]:
+    """(name, image, iterator of (k, box, bool H×W mask)) of a sample dict or a :class:`Record`:
+    the objects that have an outline, a Record's masks made one at a time (:meth:`Record.outlined`)."""
+    if hasattr(item, "outlined"):
+        image, objects = item.outlined()
+        return item.name, image, objects
+    return item["name"], item["image"], ((k, item["boxes"][k], item["masks"][k])
+                                         for k in np.flatnonzero(item["has_mask"]))
+
+
+def snips_of(item, pad: int = 4) -> list[dict]:
+    """A snip per object of a sample (or :class:`Record`) that has an outline, each with that
+    object's own mask (other objects in the snip are background: the segmenter learns to find the
+    stalk its box is about)."""
+    name, image, objects = outlined_objects(item)
     out = []
-    for k in np.flatnonzero(sample["has_mask"]):
-        s = cut_snip(sample["image"], sample["boxes"][k], pad, sample["masks"][k])
+    for k, box, mask in objects:
+        s = cut_snip(image, box, pad, mask)
         if s["image"].shape[0] >= 2 and s["image"].shape[1] >= 2:
-            s["name"] = f"{sample['name']}#{k}"
+            s["name"] = f"{name}#{k}"
             out.append(s)
     return out
 
@@ -852,11 +936,13 @@ class DetectionDataset:
     mask *after* augmentation (a mirror swaps the diagonals); an instance without a mask is upright.
     Call :meth:`set_epoch` before each epoch so every epoch draws new, reproducible augmentations."""
 
-    def __init__(self, items: list, augment=None, seed: int = 0, lean: bool = False):
+    def __init__(self, items: list, augment=None, seed: int = 0, lean: bool = False,
+                 max_short_side: int | None = None):
         self.items = list(items)
         self.augment = augment
         self.seed = seed
         self.lean = bool(lean)
+        self.max_short_side = max_short_side    # records: larger images scaled down as read (Record.load)
         self.epoch = 0
 
     def set_epoch(self, epoch: int) -> None:
@@ -868,7 +954,7 @@ class DetectionDataset:
     def sample(self, i: int) -> dict:
         it = self.items[i]
         if hasattr(it, "load"):
-            s = it.load(masks=self.lean)
+            s = it.load(masks=self.lean, max_short_side=self.max_short_side)
         else:
             s = dict(it) if self.lean else dict(it, masks=None)
         if self.augment is not None:
@@ -918,18 +1004,15 @@ class SnipDataset:
         self.items: list[dict] = []
         self.images = 0
         for it in tqdm(items, desc="cutting snips", unit="image", disable=not progress, leave=False):
-            s = it.load() if hasattr(it, "load") else it
+            name, image, objects = outlined_objects(it)
             self.images += 1
-            h, w = s["image"].shape[:2]
-            for k in np.flatnonzero(s["has_mask"]):
-                box = s["boxes"][k]
+            h, w = image.shape[:2]
+            for k, box, mask in objects:
                 bw, bh = box[2] - box[0], box[3] - box[1]
                 margin = self.pad + int(np.ceil(jit * max(bw, bh))) + 2
                 x0, y0, x1, y1 = snip_window(box, margin, w, h)
-                self.items.append({"image": s["image"][y0:y1, x0:x1].copy(),
-                                   "mask": s["masks"][k, y0:y1, x0:x1].copy(),
-                                   "box": np.asarray(box, np.float64) - (x0, y0, x0, y0),
-                                   "name": f"{s['name']}#{k}"})
+                self.items.append({"image": image[y0:y1, x0:x1].copy(), "mask": mask[y0:y1, x0:x1].copy(),
+                                   "box": np.asarray(box, np.float64) - (x0, y0, x0, y0), "name": f"{name}#{k}"})
 
     def set_epoch(self, epoch: int) -> None:
         self.epoch = int(epoch)

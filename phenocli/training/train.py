@@ -179,6 +179,14 @@ def detector_config(config: dict | None, image_size: int | None) -> dict | None:
     return cfg
 
 
+def _min_size(model) -> int | None:
+    """The shorter side (px) a torchvision detector resizes its images to, or None."""
+    size = getattr(getattr(model, "transform", None), "min_size", None)
+    if isinstance(size, (tuple, list)):
+        size = max(size) if size else None
+    return int(size) if size else None
+
+
 class MultiScale:
     """Scale jitter for a torchvision detector, whose own transform resizes every image to one size
     (so resizing the image beforehand would be undone): while training, the transform picks the
@@ -365,7 +373,11 @@ def _train(kind: str, data, out, *, epochs, batch_size, lr, device, resume, val_
                 not any(r.fmt == "masks" for r in train_recs):
             log("note: lean classes are read from outlines, and these labels are boxes only: "
                 "every stalk trains as upright")
-        train_ds = DetectionDataset(train_recs, aug_field, settings["seed"], lean=lean)
+        # images are read at up to twice the largest size the detector trains at (it scales them down
+        # to that itself): full-size masks of a 12-megapixel frame would take gigabytes
+        largest = max(getattr(scales, "train_sizes", None) or [_min_size(model) or 0])
+        train_ds = DetectionDataset(train_recs, aug_field, settings["seed"], lean=lean,
+                                    max_short_side=2 * largest if largest else None)
         collate = detection_collate
         loss_fn, select, show = None, "ap50", ("precision", "recall", "f1", "ap50")
         n_train_obj = sum(len(r.shapes) for r in train_recs) if all(r.fmt != "masks" for r in train_recs) else None
@@ -377,10 +389,10 @@ def _train(kind: str, data, out, *, epochs, batch_size, lr, device, resume, val_
         aug_field = aug.field if aug is not None else None
         height, mw = settings["image_size"], settings["max_width"]
         train_ds = SnipDataset(train_recs, settings["pad"], height, mw, aug, settings["seed"], progress)
-        val_snips = [sn for r in val_recs for sn in snips_of(r.load(), settings["pad"])]
+        val_snips = [sn for r in val_recs for sn in snips_of(r, settings["pad"])]
         if not val_snips and val_recs is not train_recs:
             log("note: the validation images hold no outlined object: validating on the training snips")
-            val_snips = [sn for r in train_recs for sn in snips_of(r.load(), settings["pad"])]
+            val_snips = [sn for r in train_recs for sn in snips_of(r, settings["pad"])]
         if not len(train_ds):
             raise PhenoError(ds.sources[0]["path"], "no object in the training images has an outline: the "
                                                     "segmenter needs polygons, RLE or mask PNGs, not boxes only")
