@@ -399,6 +399,7 @@ class Run:
                               else pd.DataFrame(columns=width_stage.COLUMNS))
         atomic_write_csv(stalks, self.out / "stalks.csv")
         self.result.outputs.append(self.out / "stalks.csv")
+        self._warn_no_ground(stalks)
         params = self.pipeline.params("count")
         if params is None:
             return
@@ -416,6 +417,20 @@ class Run:
                 self.result.outputs.append(path)
             else:
                 path.unlink(missing_ok=True)  # a report from an earlier run must not pass for this one's
+
+    def _warn_no_ground(self, stalks: pd.DataFrame) -> None:
+        """A run where most frames find no ground plane measures no width at the set height, and
+        exits 0: say so, with the likely causes, rather than leave it to a look at the status column."""
+        if not len(stalks):
+            return
+        by_frame = stalks.groupby("frame")["status"].agg(lambda st: (st == "no_ground").all())
+        n, m = int(by_frame.sum()), len(by_frame)
+        if n and n >= 0.5 * m:
+            g = self.pipeline.params("width")["ground"]
+            self._warn(f"no ground plane in {n} of {m} frame(s) with stalks: their widths are over the whole mask, at "
+                       f"no known height. Is the camera pitched more than {g['max_tilt_deg']:g}° from level "
+                       f"(width.ground.max_tilt_deg), or is there no soil in the lower {g['bottom_fraction']:.0%} of the "
+                       "image (width.ground.bottom_fraction)?")
 
     def _write_detections(self) -> None:
         """OUT/detections.json: every frame's learned boxes and masks, in COCO, for a person or another stage."""

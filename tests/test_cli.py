@@ -622,3 +622,14 @@ def test_a_bad_option_is_blamed_on_the_option(folder, args, expected):
     inp, coco, out = folder
     r = invoke(args[0], inp, "-d", coco, "-o", out, "-q", *args[1:])
     assert r.exit_code == 2 and r.output.strip() == expected and not out.exists()
+
+
+def test_a_run_that_finds_no_ground_says_so(folder):
+    inp, coco, out = folder
+    r = invoke("width", inp, "-d", coco, "-o", out, "-q", "--set", "width.ground.min_inliers=100000000")
+    assert r.exit_code == 0, r.output
+    assert (pd.read_csv(out / "stalks.csv")["status"] == "no_ground").all()
+    warnings = json.loads((out / "run.json").read_text())["result"]["warnings"]
+    assert any(w.startswith("no ground plane in 3 of 3 frame(s) with stalks") and "max_tilt_deg" in w for w in warnings)
+    r = invoke("width", inp, "-d", coco, "-o", tmp := out.parent / "out2", "-q")
+    assert not json.loads((tmp / "run.json").read_text())["result"]["warnings"]
