@@ -269,33 +269,40 @@ def pipeline_from_dict(doc, source: str, overrides=None) -> Pipeline:
     return Pipeline(str(doc.get("name", Path(source).stem)), resolved, source)
 
 
-def _param_comments() -> dict[str, str]:
-    """The one-line comments written beside each parameter in the stages' DEFAULTS, keyed by name."""
+def _param_comments(module) -> dict[str, str]:
+    """The one-line comments written beside each parameter in a stage module's DEFAULTS, keyed by
+    name (per module: two stages' parameters of one name mean different things)."""
     import inspect
-    from .stages import ground as ground_stage
     found: dict[str, str] = {}
-    for mod in (disparity_stage, detect_stage, segment_stage, width_stage, ground_stage, count_stage):
-        for m in re.finditer(r'^\s*"(\w+)":[^#\n]*#\s*(.+)$', inspect.getsource(mod), re.M):
-            found.setdefault(m.group(1), m.group(2).strip())
+    for m in re.finditer(r'^\s*"(\w+)":[^#\n]*#\s*(.+)$', inspect.getsource(module), re.M):
+        found.setdefault(m.group(1), m.group(2).strip())
     return found
 
 
+STAGE_MODULES = {"disparity": disparity_stage, "detect": detect_stage, "segment": segment_stage,
+                 "width": width_stage, "count": count_stage}
+
+
 def template_text() -> str:
-    """A commented starter pipeline listing every stage and parameter with its default.
+    """A commented starter pipeline listing every stage and parameter, with the values the shipped
+    ``width`` pipeline runs with (the stage's default where that file sets none), so that running
+    it does what ``phenocli width`` does.
 
     Built from the stages' own defaults and comments, so it can never drift from the code.
     """
-    comments = _param_comments()
-    lines = ["# phenocli pipeline: every stage and parameter with its default.",
-             "# Keep the stages you need, in this order; delete parameters you do not change.",
+    from .stages import ground as ground_stage
+    shipped_values = dict(load_pipeline("width").stages)
+    lines = ["# phenocli pipeline: every stage and parameter, as the shipped width pipeline sets them",
+             "# (the stage's default elsewhere). Keep the stages you need, in this order; delete",
+             "# parameters you do not change.",
              "# Run it with:  phenocli run THIS.yaml INPUT --out OUT [--detections DETS]",
              "name: my-pipeline", "stages:"]
 
-    def emit(params: dict, indent: int) -> None:
+    def emit(params: dict, indent: int, comments: dict) -> None:
         for key, val in params.items():
             if isinstance(val, dict):
                 lines.append(" " * indent + f"{key}:")
-                emit(val, indent + 2)
+                emit(val, indent + 2, _param_comments(ground_stage) if key == "ground" else {})
                 continue
             text = yaml.safe_dump(val, default_flow_style=True).strip().removesuffix("...").strip()
             entry = " " * indent + f"{key}: {text}"
@@ -305,5 +312,5 @@ def template_text() -> str:
     for name, spec in STAGES.items():
         lines.append(f"  # {name}: {spec.summary}")
         lines.append(f"  - {name}:")
-        emit(spec.defaults, 6)
+        emit(shipped_values.get(name, spec.defaults), 6, _param_comments(STAGE_MODULES[name]))
     return "\n".join(lines) + "\n"

@@ -13,14 +13,19 @@ def test_shipped_pipelines_load(name):
     assert [n for n, _ in p.stages][0] == "disparity"
 
 
-def test_template_lists_every_default_and_is_itself_valid(tmp_path):
+def test_template_lists_every_parameter_as_the_width_pipeline_runs_and_is_itself_valid(tmp_path):
     path = tmp_path / "t.yaml"
     path.write_text(template_text())
     p = load_pipeline(path)
     assert [n for n, _ in p.stages] == list(STAGES)
+    shipped = dict(load_pipeline("width").stages)
     for name, params in p.stages:
-        assert params == STAGES[name].defaults
-    assert "# smallest disparity searched" in template_text()
+        assert params == shipped[name] and set(params) == set(STAGES[name].defaults)
+    assert p.params("width")["min_score"] == 0.95 != STAGES["width"].defaults["min_score"]   # the score gate
+    text = template_text()
+    assert "# smallest disparity searched" in text
+    seg = text[text.index("- segment:"):text.index("- width:")]
+    assert "segmenter weights file" in seg and "detector weights" not in seg   # each stage's own comments
 
 
 def test_all_errors_reported_at_once():
