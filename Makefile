@@ -20,7 +20,7 @@ $(STAMP): pyproject.toml
 	@ldconfig -p | grep -q 'libusb-1.0.so' || { echo "installing libusb-1.0-0 (needed by open3d)"; \
 	  $(SUDO) apt-get update -qq && $(SUDO) apt-get install -y -qq libusb-1.0-0 >/dev/null; }
 	@$(PYTHON) -c 'import sys; assert sys.version_info[:2] == (3, 11), "phenocli needs Python 3.11, found " + sys.version.split()[0]'
-	@test -x $(VENV)/bin/python || $(PYTHON) -m venv $(VENV) 2>/dev/null || { \
+	@$(VENV)/bin/python -m pip --version >/dev/null 2>&1 || $(PYTHON) -m venv --clear $(VENV) || { \
 	  echo "installing python3.11-venv (Debian leaves venv's pip out of python3.11)"; \
 	  $(SUDO) apt-get update -qq && $(SUDO) apt-get install -y -qq python3.11-venv >/dev/null && \
 	  $(PYTHON) -m venv --clear $(VENV); }

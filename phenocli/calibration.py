@@ -57,7 +57,7 @@ _UNIT_TO_M = {"m": 1.0, "cm": 0.01, "mm": 0.001}
 _MAX_UNITLESS_T = 1.0
 # Where a principal point may lie, as fractions of the image's width and height, for a file
 # without an image size to be taken for the frames' resolution.
-_CENTRE_BAND = (0.3, 0.7)
+_CENTRE_BAND = (0.4, 0.6)   # catches frames 1.5x or 2/3 the calibrated size, too
 
 _DISTORTION_COUNTS = (4, 5, 8, 12, 14)  # what OpenCV's pinhole model accepts
 _SUPPORTED_DISTORTION_MODELS = ("plumb_bob", "rational_polynomial")
@@ -517,7 +517,7 @@ def _stereo_rectify(path, K1, D1, K2, D2, size, R, T):
 
 
 def _t_units_to_m(path: Path, doc: dict[str, Any], T: np.ndarray) -> float:
-    """Metres per unit of T, from T_units (or units); refuses to guess when |T| > 5."""
+    """Metres per unit of T, from T_units (or units); refuses to guess when |T| > 1."""
     key = "T_units" if "T_units" in doc else "units" if "units" in doc else None
     if key is None:
         near = [str(k) for k in doc if "unit" in str(k).lower()]

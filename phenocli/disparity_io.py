@@ -49,7 +49,9 @@ def _as_disparity(arr: np.ndarray, path: Path) -> np.ndarray:
     neg = finite[finite < 0]
     # a few negative codes (-1, -16) mark "no match"; a map of varied negative values is the other
     # convention (right x minus left x), which would read as no depth anywhere
-    if len(neg) and (finite > 0).sum() < 0.1 * len(neg) and len(np.unique(neg[:100_000])) > 2:
+    sample = neg[:100_000]
+    if (len(neg) and (finite > 0).sum() < 0.1 * len(neg) and len(np.unique(sample)) > 10
+            and np.percentile(sample, 95) - np.percentile(sample, 5) > 2.0):
         raise PhenoError(path, f"{len(neg) / len(finite):.0%} of the disparities are negative: a right-minus-left "
                                "map? phenocli reads left x minus right x (positive); negate it")
     return out

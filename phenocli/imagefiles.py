@@ -22,17 +22,54 @@ def jpeg_is_complete(data: bytes) -> bool:
     return data.rfind(b"\xff\xd9") > data.rfind(b"\xff\xda") >= 0
 
 
-PNG_END = b"IEND\xaeB`\x82"     # a PNG's last chunk: IEND and its CRC (it holds no data)
+PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
+
+
+def png_is_complete(read, size: int) -> bool:
+    """Whether a PNG reaches its closing IEND chunk, walking its chunks (4-byte length, 4-byte type,
+    data, 4-byte CRC) from the signature on. ``read(offset, n)`` gives n bytes at ``offset`` of a
+    file of ``size`` bytes, so a file on disk is walked by seeking, not read whole. Bytes some
+    writers leave after IEND are allowed."""
+    pos = len(PNG_SIGNATURE)
+    while pos + 8 <= size:
+        head = read(pos, 8)
+        length = int.from_bytes(head[:4], "big")
+        pos += 12 + length
+        if head[4:8] == b"IEND":
+            return pos <= size
+    return False
+
+
+def _jpeg_tail_is_complete(tail: bytes) -> bool:
+    # the end-of-image marker, with no scan after it (entropy-coded data never holds FF D9)
+    return tail.rfind(b"\xff\xd9") > tail.rfind(b"\xff\xda")
 
 
 def file_is_complete(data: bytes) -> bool:
     """False for a JPEG or PNG cut short (a JPEG without its end-of-image marker after the last scan,
-    a PNG without its closing IEND chunk near the end); True for any other file, which cannot be told.
-    A few bytes some writers leave after the end are allowed."""
+    a PNG whose chunks end before IEND); True for any other file, which cannot be told."""
     if data[:2] == b"\xff\xd8":
         return jpeg_is_complete(data)
-    if data[:8] == b"\x89PNG\r\n\x1a\n":
-        return PNG_END in data[-1024:]
+    if data[:8] == PNG_SIGNATURE:
+        return png_is_complete(lambda at, n: data[at:at + n], len(data))
+    return True
+
+
+def path_is_complete(path: Path) -> bool:
+    """:func:`file_is_complete` for a file on disk, reading only its head and tail (JPEG) or its chunk
+    headers (PNG): cheap enough to check thousands of training images before the first epoch."""
+    with open(path, "rb") as fh:
+        size = fh.seek(0, 2)
+        fh.seek(0)
+        head = fh.read(8)
+        if head[:2] == b"\xff\xd8":
+            fh.seek(max(0, size - 65536))
+            return _jpeg_tail_is_complete(fh.read())
+        if head == PNG_SIGNATURE:
+            def read(at, n):
+                fh.seek(at)
+                return fh.read(n)
+            return png_is_complete(read, size)
     return True
 
 

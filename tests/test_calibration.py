@@ -666,6 +666,9 @@ def test_a_file_without_a_size_refuses_frames_of_another_resolution(tmp_path, ri
                                          r"1[23]\d\dx7\d\d, but the frames are 640x360") as err:
         load_calibration(path).rectify(small, small)
     assert str(path) in str(err.value) and "\n" not in str(err.value)
+    large = np.zeros((H * 3 // 2, W * 3 // 2), np.uint8)             # 1920x1080: the point at a third
+    with pytest.raises(PhenoError, match="but the frames are 1920x1080"):
+        load_calibration(path).rectify(large, large)
     calib = load_calibration(path)
     full = np.zeros((H, W), np.uint8)
     calib.rectify(full, full)

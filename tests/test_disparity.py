@@ -220,6 +220,12 @@ def test_a_right_minus_left_map_is_refused_and_invalid_codes_are_not(tmp_path):
     assert (read_disparity(tmp_path / "coded.npy") == coded).all()
     np.save(tmp_path / "none.npy", np.full((40, 50), -16.0, np.float32))   # nothing matched at all
     assert (read_disparity(tmp_path / "none.npy") == -16).all()
+    sparse = np.full((40, 50), -1.0, np.float32)                       # little matched, three invalid codes
+    sparse[::7, ::9] = -2.0
+    sparse[::11, ::5] = -3.0
+    sparse[0, :20] = 80.0
+    np.save(tmp_path / "sparse.npy", sparse)
+    assert (read_disparity(tmp_path / "sparse.npy") == sparse).all()
 
 
 # ----------------------------------------------------------------------------- file I/O

@@ -932,8 +932,9 @@ def test_the_header_check_finds_what_loading_would_refuse(tmp_path):
         D.check_records(recs)
     with pytest.raises(PhenoError, match="frame_0000.png: truncated PNG"):
         recs[0].load()                                                 # the pipeline's reader says so too
-    png.write_bytes(whole + b"\0" * 8)                                 # bytes after the end are allowed
+    png.write_bytes(whole + b"\0" * 4096)                              # bytes after the end are allowed
     D.check_records(recs)
+    assert recs[0].load()["image"].shape == (H, W, 3)
     ok, enc = cv2.imencode(".jpg", stalk_image([(20, 10, 30, 80)]))
     jpg = data / "left" / "frame_0000.jpg"
     jpg.write_bytes(enc.tobytes()[:-400])

@@ -786,15 +786,16 @@ def _check_unique(records: list[Record]) -> None:
 def _check_file(path: Path, what: str) -> None:
     """PhenoError for a file that is missing, unreadable or cut short (a JPEG or PNG without its end)."""
     try:
-        data = path.read_bytes()
+        if path.stat().st_size == 0:
+            raise PhenoError(path, f"{what} is empty")
+        complete = imagefiles.path_is_complete(path)
     except FileNotFoundError:
         raise PhenoError(path, f"{what} does not exist") from None
     except OSError as e:
         raise PhenoError(path, f"cannot read {what}: {e.strerror or e}") from None
-    if not data:
-        raise PhenoError(path, f"{what} is empty")
-    if not imagefiles.file_is_complete(data):
-        fmt = "JPEG" if data[:2] == b"\xff\xd8" else "PNG"
+    if not complete:
+        with path.open("rb") as fh:
+            fmt = "JPEG" if fh.read(2) == b"\xff\xd8" else "PNG"
         raise PhenoError(path, f"{what} is cut short (a truncated {fmt})")
 
 
