@@ -57,7 +57,7 @@ _UNIT_TO_M = {"m": 1.0, "cm": 0.01, "mm": 0.001}
 _MAX_UNITLESS_T = 1.0
 # Where a principal point may lie, as fractions of the image's width and height, for a file
 # without an image size to be taken for the frames' resolution.
-_CENTRE_BAND = (0.4, 0.6)   # catches frames 1.5x or 2/3 the calibrated size, too
+_CENTRE_BAND = (0.35, 0.65)  # catches frames 1.5x or 2/3 the calibrated size, too
 
 _DISTORTION_COUNTS = (4, 5, 8, 12, 14)  # what OpenCV's pinhole model accepts
 _SUPPORTED_DISTORTION_MODELS = ("plumb_bob", "rational_polynomial")
