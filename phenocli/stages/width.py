@@ -192,21 +192,19 @@ def _row_depths(profile, v: np.ndarray, z: float, cam) -> np.ndarray:
         return np.where(d > 0, cam.fx * cam.baseline_m / np.where(d > 0, d, 1.0), z)
 
 
-def _stalk_axis(centre, slope: float | None, length_px: float, profile, d_ax: float, cam) -> np.ndarray | None:
-    """Unit direction (camera frame) of the stalk's axis at a width axis centred at ``centre`` (px):
-    two points on its centre line (``slope`` columns per row) a little above and below, at the
-    depths its disparity profile gives there. None without a slope."""
+def _stalk_axis(slope: float | None, cam) -> np.ndarray | None:
+    """Unit direction (camera frame) of the stalk's axis as its image shows it: its centre line
+    (``slope`` columns per row) taken at one depth. None without a slope.
+
+    Only the lean across the image changes the width the rays measure; a lean towards or away from
+    the camera (or a pitched camera's view of an upright stalk) turns the axis about the camera's
+    X axis, which leaves the tangent rays' width across X as it is. So the depth along the stalk,
+    which the disparity gives far less precisely than the mask gives its lean, is left out.
+    """
     if slope is None:
         return None
-    k = 0.5 * length_px + 5.0
-    pts = []
-    for dv in (-k, k):
-        u, v = centre[0] + slope * dv, centre[1] + dv
-        zz = float(_row_depths(profile, np.array([v]), cam.fx * cam.baseline_m / d_ax, cam)[0])
-        pts.append(point_at_depth(u, v, zz, cam.fx, cam.fy, cam.cx, cam.cy))
-    axis = pts[1] - pts[0]
-    n = float(np.linalg.norm(axis))
-    return axis / n if n > 0 else None
+    axis = np.array([slope * cam.fy / cam.fx, 1.0, 0.0])
+    return axis / np.linalg.norm(axis)
 
 
 def _full_width_px(region: np.ndarray, band: np.ndarray, p: dict, z: float, cam) -> float:
@@ -392,7 +390,7 @@ def measure_stalk(det: Detection, mask: np.ndarray | None, disparity: np.ndarray
         z_ax = cam.fx * cam.baseline_m / d_ax
         # the rays are compared across the stalk's own axis: across the vertical, a stalk leaning
         # 20° in the image would lose 6 % of its width (cos 20°)
-        axis = _stalk_axis(a.centre, slope, a.length_px, profile, d_ax, cam)
+        axis = _stalk_axis(slope, cam)
         w_tan = width_tangent((a.x1, a.y1), (a.x2, a.y2), z_ax, cam.fx, cam.fy, cam.cx, cam.cy,
                               axis if axis is not None else up)
         w_pap = width_paper(a.length_px, z_ax, cam.fx)
