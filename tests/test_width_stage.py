@@ -190,18 +190,6 @@ def test_a_leaning_stalk_is_measured_across_its_own_axis(lean):
     assert row["height_cm"] == pytest.approx(30.48, abs=0.3)
 
 
-@pytest.mark.parametrize("pitch, cam_h", [(10.0, 0.6), (20.0, 0.6), (20.0, 0.9), (30.0, 0.9)])
-def test_a_pitched_camera_reads_the_width_at_the_set_height(pitch, cam_h):
-    """Seen from above at a slant, a stalk's depth changes along it: each row's height comes from its
-    own depth (one depth for all put the band at 15.7 cm for 30°, 0.9 m, and lost 20°, 0.9 m)."""
-    disp, mask, det, cam = traced_scene(pitch_deg=pitch, cam_h=cam_h)
-    (row,), plane = measure_frame([det], disp, cam, {})
-    assert plane is not None and plane.normal[1] == pytest.approx(-math.cos(math.radians(pitch)), abs=0.01)
-    assert row["status"] == "ok"
-    assert row["height_cm"] == pytest.approx(30.48, abs=0.3)
-    assert row["width_mm"] == pytest.approx(20.0, abs=0.8)
-
-
 def test_a_band_cut_by_the_bottom_of_the_image_is_not_visible_at_height():
     """A level camera 0.6 m up sees the set height only in its last rows: the band is a sliver, which
     is "not visible at height", not "no valid axis"."""

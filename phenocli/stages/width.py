@@ -182,16 +182,6 @@ def _disparity_profile(disparity: np.ndarray, region: np.ndarray, min_rows: int 
     return _trimmed_line((rows + row0).astype(float), meds[rows].astype(float), min_rows)
 
 
-def _row_depths(profile, v: np.ndarray, z: float, cam) -> np.ndarray:
-    """Depth (m) of the stalk at image rows ``v``, from its disparity profile; ``z`` where there is
-    none, or where the line gives no positive disparity."""
-    if profile is None:
-        return np.full(len(v), z)
-    d = np.polyval(profile, v)
-    with np.errstate(divide="ignore"):
-        return np.where(d > 0, cam.fx * cam.baseline_m / np.where(d > 0, d, 1.0), z)
-
-
 def _stalk_axis(slope: float | None, cam) -> np.ndarray | None:
     """Unit direction (camera frame) of the stalk's axis as its image shows it: its centre line
     (``slope`` columns per row) taken at one depth. None without a slope.
@@ -325,14 +315,15 @@ def measure_stalk(det: Detection, mask: np.ndarray | None, disparity: np.ndarray
     z = cam.fx * cam.baseline_m / d_all
     row["depth_m"] = z
 
-    profile = _disparity_profile(disp, region, row0=y0)
     band = region
     if plane is not None:
         v = np.arange(h, dtype=float)
-        # each row at the stalk's own depth there: seen by a pitched camera, a stalk's depth changes
-        # along it, and one depth for all rows would put the band centimetres off the set height
-        zv = _row_depths(profile, v, z, cam)
-        pts = np.stack([(u_mid - cam.cx) * zv / cam.fx, (v - cam.cy) * zv / cam.fy, zv], axis=1)
+        # every row at the stalk's median depth: right for a camera near the set height, as field
+        # rigs are; a camera well above it and pitched reads the band off the set height (0.6 m up,
+        # pitched 10-20°: about 1.4 cm low). Each row at the depth of the stalk's disparity profile
+        # fixes that on constructed scenes, but on the tuning rows it let 12 partly hidden views
+        # through as measured (width MAE 3.6 mm on them), so it is not used.
+        pts = np.stack([np.full(h, (u_mid - cam.cx) * z / cam.fx), (v - cam.cy) * z / cam.fy, np.full(h, z)], axis=1)
         heights_cm = plane.height_m(pts) * 100.0
         rows_in = np.abs(heights_cm - p["height_cm"]) <= p["height_tol_cm"]
         band = region & rows_in[y0:y1, None]
@@ -367,6 +358,7 @@ def measure_stalk(det: Detection, mask: np.ndarray | None, disparity: np.ndarray
     min_len_px = max(p["min_width_share"] * _full_width_px(region, band, p, z, cam),
                      p["min_stalk_share"] * _stalk_width_px(region))
     slope = float(line[0]) if line is not None else None      # the stalk's lean in the image, columns per row
+    profile = _disparity_profile(disp, region, row0=y0)
     best = None
     for a in axes:
         if a.length_px < min_len_px:
