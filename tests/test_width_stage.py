@@ -196,3 +196,14 @@ def test_a_band_cut_by_the_bottom_of_the_image_is_not_visible_at_height():
     disp, mask, det, cam = traced_scene(cam_h=0.6)
     (row,), _ = measure_frame([det], disp, cam, {})
     assert row["status"] == "not_visible_at_height"
+
+
+@pytest.mark.parametrize("tol", [0.4, 1.0])
+def test_a_band_thinner_than_the_stalk_is_wide_still_gives_its_width(tol):
+    """±0.4 cm is a band 13 px tall on a 33 px wide stalk: its ellipse lies on its side, and the
+    angle limit dropped the axis (no_valid_axis); it is now fitted on 1.5 stalk widths of rows."""
+    disp, mask, det, cam = traced_scene(diameter_m=0.02 if tol < 1 else 0.025)
+    (row,), _ = measure_frame([det], disp, cam, {"height_tol_cm": tol})
+    assert row["status"] == "ok"
+    assert row["width_mm"] == pytest.approx(20.0 if tol < 1 else 25.0, abs=0.8)
+    assert row["height_cm"] == pytest.approx(30.48, abs=1.5)

@@ -345,6 +345,14 @@ def measure_stalk(det: Detection, mask: np.ndarray | None, disparity: np.ndarray
     if not band.any():
         row["status"] = "not_visible_at_height"
         return row
+    if plane is not None and not (rows_in[0] or rows_in[-1]):
+        # a band fewer rows tall than 1.5 stalk widths is wider than tall: its ellipse's minor axis
+        # would turn vertical and the angle limit drop it, so the ellipse is fitted on that many rows
+        # around the band (the default band, 5 cm, is taller than any stalk is wide)
+        need = 1.5 * _full_width_px(region, band, p, z, cam)
+        rows = np.flatnonzero(rows_in)
+        if rows[-1] - rows[0] + 1 < need:
+            band = region & (np.abs(np.arange(y0, y1) - 0.5 * (rows[0] + rows[-1])) <= need / 2)[:, None]
     axes = [a for a in minor_axes(band, p["min_blob_px"], offset=(x0, y0)) if a.angle_deg <= p["max_axis_angle_deg"]]
     row["n_axes"] = len(axes)
     if not axes:
