@@ -10,7 +10,7 @@ import typer
 
 from . import __version__
 from .errors import PhenoError
-from .pipeline import shipped
+from .pipeline import STAGES, shipped
 
 app = typer.Typer(add_completion=False, no_args_is_help=True, pretty_exceptions_enable=False,
                   help="Batch phenotyping of field-robot stereo frames and ROS bags: stalk count and width, tomato stems.")
@@ -202,7 +202,6 @@ def count(input: Path = InputArg, out: Path = OutOpt, detections: Optional[Path]
 def _option_override(option: str, stage: str, param: str, value) -> tuple[str, str, object]:
     """An option's setting as a pipeline override, checked by the stage's own rules first so that a
     bad value is blamed on the option the user typed (not on --set or the pipeline file)."""
-    from .pipeline import STAGES
     spec = STAGES[stage]
     problems = [e for e in spec.validate({**spec.defaults, param: value}) if e.startswith(param)]
     if problems:

@@ -45,19 +45,10 @@ def _jpeg_tail_is_complete(tail: bytes) -> bool:
     return tail.rfind(b"\xff\xd9") > tail.rfind(b"\xff\xda")
 
 
-def file_is_complete(data: bytes) -> bool:
-    """False for a JPEG or PNG cut short (a JPEG without its end-of-image marker after the last scan,
-    a PNG whose chunks end before IEND); True for any other file, which cannot be told."""
-    if data[:2] == b"\xff\xd8":
-        return jpeg_is_complete(data)
-    if data[:8] == PNG_SIGNATURE:
-        return png_is_complete(lambda at, n: data[at:at + n], len(data))
-    return True
-
-
 def path_is_complete(path: Path) -> bool:
-    """:func:`file_is_complete` for a file on disk, reading only its head and tail (JPEG) or its chunk
-    headers (PNG): cheap enough to check thousands of training images before the first epoch."""
+    """False for a JPEG or PNG on disk that is cut short (the checks :func:`read_raw` makes), reading
+    only its head and tail (JPEG) or its chunk headers (PNG): cheap enough to check thousands of
+    training images before the first epoch. True for any other file, which cannot be told."""
     with open(path, "rb") as fh:
         size = fh.seek(0, 2)
         fh.seek(0)
@@ -94,7 +85,7 @@ def read_raw(path: Path) -> np.ndarray:
         raise FrameError(path, f"cannot read image: {e.strerror or e}") from None
     if data[:2] == b"\xff\xd8" and not jpeg_is_complete(data):
         raise FrameError(path, "truncated JPEG (no end-of-image marker after its last scan)")
-    if not file_is_complete(data):
+    if data[:8] == PNG_SIGNATURE and not png_is_complete(lambda at, n: data[at:at + n], len(data)):
         raise FrameError(path, "truncated PNG (no IEND chunk at its end)")
     img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED) if data else None
     if img is None:

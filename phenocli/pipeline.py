@@ -138,10 +138,9 @@ def _merge_checked(defaults: dict, given: dict, where: str, errors: list[str], w
             else:
                 out[key] = val
         elif isinstance(dv, (int, float)):
-            if isinstance(val, str) and _yaml11_number(val) is not None:
-                val = _yaml11_number(val)     # PyYAML reads YAML 1.1, where 1e-2 (no dot) is text
-                if isinstance(dv, int) and val.is_integer():
-                    val = int(val)
+            number = _yaml11_number(val) if isinstance(val, str) else None   # PyYAML reads YAML 1.1: 1e-2 is text
+            if number is not None:
+                val = int(number) if isinstance(dv, int) and number.is_integer() else number
             if isinstance(val, bool) or not isinstance(val, (int, float)):
                 errors.append(f"{where}.{key}: must be a number, not {val!r}")
             else:

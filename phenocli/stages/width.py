@@ -319,10 +319,8 @@ def measure_stalk(det: Detection, mask: np.ndarray | None, disparity: np.ndarray
     if plane is not None:
         v = np.arange(h, dtype=float)
         # every row at the stalk's median depth: right for a camera near the set height, as field
-        # rigs are; a camera well above it and pitched reads the band off the set height (0.6 m up,
-        # pitched 10-20°: about 1.4 cm low). Each row at the depth of the stalk's disparity profile
-        # fixes that on constructed scenes, but on the tuning rows it let 12 partly hidden views
-        # through as measured (width MAE 3.6 mm on them), so it is not used.
+        # rigs are (one well above it and pitched reads the band off it); the disparity profile's
+        # depth per row is too noisy on partly hidden stalks to do better (README, height_cm)
         pts = np.stack([np.full(h, (u_mid - cam.cx) * z / cam.fx), (v - cam.cy) * z / cam.fy, np.full(h, z)], axis=1)
         heights_cm = plane.height_m(pts) * 100.0
         rows_in = np.abs(heights_cm - p["height_cm"]) <= p["height_tol_cm"]
@@ -345,14 +343,15 @@ def measure_stalk(det: Detection, mask: np.ndarray | None, disparity: np.ndarray
     if not band.any():
         row["status"] = "not_visible_at_height"
         return row
+    full_px = _full_width_px(region, band, p, z, cam)
     if plane is not None and not (rows_in[0] or rows_in[-1]):
         # a band fewer rows tall than 1.5 stalk widths is wider than tall: its ellipse's minor axis
         # would turn vertical and the angle limit drop it, so the ellipse is fitted on that many rows
         # around the band (the default band, 5 cm, is taller than any stalk is wide)
-        need = 1.5 * _full_width_px(region, band, p, z, cam)
         rows = np.flatnonzero(rows_in)
-        if rows[-1] - rows[0] + 1 < need:
-            band = region & (np.abs(np.arange(y0, y1) - 0.5 * (rows[0] + rows[-1])) <= need / 2)[:, None]
+        if rows[-1] - rows[0] + 1 < 1.5 * full_px:
+            band = region & (np.abs(np.arange(y0, y1) - 0.5 * (rows[0] + rows[-1])) <= 0.75 * full_px)[:, None]
+            full_px = _full_width_px(region, band, p, z, cam)
     axes = [a for a in minor_axes(band, p["min_blob_px"], offset=(x0, y0)) if a.angle_deg <= p["max_axis_angle_deg"]]
     row["n_axes"] = len(axes)
     if not axes:
@@ -363,8 +362,7 @@ def measure_stalk(det: Detection, mask: np.ndarray | None, disparity: np.ndarray
         return row
     up = np.asarray(plane.normal) if plane is not None else None
     # shorter axes are partial views: narrower than the stalk nearby, or a sliver of its whole mask
-    min_len_px = max(p["min_width_share"] * _full_width_px(region, band, p, z, cam),
-                     p["min_stalk_share"] * _stalk_width_px(region))
+    min_len_px = max(p["min_width_share"] * full_px, p["min_stalk_share"] * _stalk_width_px(region))
     slope = float(line[0]) if line is not None else None      # the stalk's lean in the image, columns per row
     profile = _disparity_profile(disp, region, row0=y0)
     best = None

@@ -303,8 +303,12 @@ class Record:
     def _load_mask_png(self, image: np.ndarray, stored: tuple[int, int], masks: bool = True) -> dict:
         """The sample of a mask-PNG pair; ``image`` may be scaled down from its ``stored`` (H, W)."""
         lab, ids = self._mask_labels(image.shape[:2], stored)
-        boxes = np.array([masks_to_boxes((lab == i)[None])[0] for i in ids], np.float32).reshape(-1, 4)
-        stack = np.array([lab == i for i in ids], bool).reshape(-1, *image.shape[:2]) if masks else None
+        if masks:
+            stack = np.array([lab == i for i in ids], bool).reshape(-1, *image.shape[:2])
+            boxes = masks_to_boxes(stack)
+        else:                                   # one object's mask at a time, for its box
+            stack = None
+            boxes = np.array([masks_to_boxes((lab == i)[None])[0] for i in ids], np.float32).reshape(-1, 4)
         return make_sample(self.name, image, boxes, stack, np.ones(len(ids), bool))
 
     def outlined(self):

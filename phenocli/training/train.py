@@ -375,7 +375,7 @@ def _train(kind: str, data, out, *, epochs, batch_size, lr, device, resume, val_
                 "every stalk trains as upright")
         # images are read at up to twice the largest size the detector trains at (it scales them down
         # to that itself): full-size masks of a 12-megapixel frame would take gigabytes
-        largest = max(getattr(scales, "train_sizes", None) or [_min_size(model) or 0])
+        largest = max(scales.train_sizes) if scales is not None and scales.ok else _min_size(model)
         train_ds = DetectionDataset(train_recs, aug_field, settings["seed"], lean=lean,
                                     max_short_side=2 * largest if largest else None)
         collate = detection_collate
