@@ -509,3 +509,40 @@ def test_save_weights_refuses_bad_arguments(saved, tmp_path):
     with pytest.raises(ValueError, match="does not match"):
         save_weights(tmp_path / "x.pt", saved["seg"], "detector", None, {})
     assert not (tmp_path / "x.pt").exists()
+
+
+def test_segment_resizes_snips_as_the_weights_were_trained(tmp_path):
+    """A segmenter trained with ``--image-size 48`` sees 48-row snips at run time too (as in its
+    validation, engine.predict_snip), and the stage cuts snips with the pad it was trained with."""
+    from phenocli.detections import Detection, decode_rle
+    from phenocli.stages.segment import DEFAULTS as SEG_DEFAULTS, segment_frame
+    from phenocli.training.engine import predict_snip
+    torch.manual_seed(5)
+    settings = {"snip_height": 48, "snip_max_width": None, "snip_pad": 8, "snip_max_side": 1024}
+    save_weights(tmp_path / "s48.pt", build_segmenter(pretrained_backbone=False).eval(), "segmenter", None,
+                 {"settings": settings})
+    model, _ = load_weights(tmp_path / "s48.pt", "segmenter")
+    assert model.snip_size == {"height": 48, "max_width": None, "max_side": 1024, "pad": 8}
+    seen = []
+    model.register_forward_pre_hook(lambda m, args: seen.append(tuple(args[0].shape[-2:])))
+    rng = np.random.default_rng(0)
+    snip = rng.integers(0, 256, (200, 30, 3), dtype=np.uint8)
+    mask = segment(model, snip, threshold=0.5)
+    assert mask.shape == (200, 30) and seen[-1] == (48, 7)          # 30 · 48/200 = 7.2 columns
+    # the same pixels as the training's validation marks (it takes RGB; logit > 0 is probability > 0.5)
+    with torch.no_grad():
+        np.testing.assert_array_equal(mask, predict_snip(model, snip[..., ::-1].copy(), "cpu", 48, None) > 0)
+    # the stage pads each box by the weights' 8 px, not a fixed 4
+    image = rng.integers(0, 256, (300, 200, 3), dtype=np.uint8)
+    det = Detection(0, 50.0, 40.0, 70.0, 240.0, 0.9)
+    segment_frame(model, image, [det], dict(SEG_DEFAULTS, keep_existing=False, lean_corridor=False, threads=1))
+    assert seen[-1] == (48, round(36 * 48 / 216))
+    full = decode_rle(det.rle, 300, 200)
+    assert not full[:40].any() and not full[240:].any() and not full[:, :50].any() and not full[:, 70:].any()
+    segment_frame(model, image, [det], dict(SEG_DEFAULTS, pad_px=0, keep_existing=False, threads=1))
+    assert seen[-1] == (48, round(20 * 48 / 200))                    # a pad set in the pipeline wins
+    # weights that record no snip size: each snip at its own size, the longest side capped at 1024
+    plain = build_segmenter(pretrained_backbone=False).eval()
+    plain.register_forward_pre_hook(lambda m, args: seen.append(tuple(args[0].shape[-2:])))
+    assert segment(plain, snip).shape == (200, 30) and seen[-1] == (200, 30)
+    assert segment(plain, np.zeros((2048, 20, 3), np.uint8)).shape == (2048, 20) and seen[-1] == (1024, 10)

@@ -121,7 +121,10 @@ def test_coco_cvat_layout_and_category_filter(tmp_path):
         "annotations": [{"id": 1, "image_id": 1, "category_id": 1, "bbox": [5, 5, 10, 55], "segmentation": []},
                         {"id": 2, "image_id": 1, "category_id": 2, "bbox": [50, 5, 30, 20],
                          "segmentation": [rect_poly(50, 5, 80, 25)]}]}))
-    s = D.find_records(folder).records[0].load()
+    # two classes and no --label: the leaf would train as a stalk
+    with pytest.raises(PhenoError, match=r"2 classes \('stalk' \(1\), 'leaf' \(1\)\).*--label"):
+        D.find_records(folder)
+    s = D.find_records(folder, label="*").records[0].load()   # a pattern naming both
     assert len(s["boxes"]) == 2 and list(s["has_mask"]) == [False, True]   # a box-only label has no outline
     s = D.find_records(folder, label="stalk").records[0].load()
     np.testing.assert_array_equal(s["boxes"], [[5, 5, 15, 60]])
@@ -147,7 +150,9 @@ def test_labelme_pair(tmp_path):
     assert s["name"] == "plot3"
     np.testing.assert_array_equal(s["boxes"], [[30, 10, 40, 90], [80, 20, 90, 50]])
     assert s["masks"][0].sum() == 10 * 80 and list(s["has_mask"]) == [True, False]
-    assert len(D.find_records(tmp_path / "lm").records[0].load()["boxes"]) == 3   # default: every label
+    with pytest.raises(PhenoError, match=r"2 classes \('stalk' \(2\), 'leaf' \(1\)\)"):
+        D.find_records(tmp_path / "lm")
+    assert len(D.find_records(tmp_path / "lm", label="*").records[0].load()["boxes"]) == 3
     # embedded imageData when the image file is gone
     ok, enc = cv2.imencode(".png", img[..., ::-1])
     (tmp_path / "lm" / "plot3.png").unlink()
@@ -156,6 +161,35 @@ def test_labelme_pair(tmp_path):
     (tmp_path / "lm" / "plot3.json").write_text(json.dumps(d))
     s2 = D.find_records(tmp_path / "lm", label="stalk").records[0].load()
     np.testing.assert_array_equal(s2["image"], img)
+
+
+def _labelme(folder, name, labels):
+    """A LabelMe pair NAME.png + NAME.json in ``folder`` with one 10 px wide stalk polygon per label."""
+    write_png(folder / f"{name}.png", stalk_image([(10 + 20 * k, 5, 20 + 20 * k, 60) for k in range(len(labels))]))
+    (folder / f"{name}.json").write_text(json.dumps({
+        "imagePath": f"{name}.png", "imageHeight": H, "imageWidth": W, "imageData": None,
+        "shapes": [{"label": lab, "shape_type": "polygon", "group_id": None,
+                    "points": [[10 + 20 * k, 5], [20 + 20 * k, 5], [20 + 20 * k, 60], [10 + 20 * k, 60]]}
+                   for k, lab in enumerate(labels)]}))
+
+
+def test_labelme_label_not_matched_is_noted(tmp_path):
+    _labelme(tmp_path / "lm", "a", ["sorghum_stalk", "sorghum_stalk"])
+    _labelme(tmp_path / "lm", "b", ["Sorghum_stalk", "Sorghum_stalk", "Sorghum_stalk"])   # another spelling
+    ds = D.find_records(tmp_path / "lm", label="sorghum_stalk")
+    assert [len(r.shapes) for r in ds.records] == [2, 0]
+    note = [n for n in ds.notes if "LabelMe" in n]
+    assert len(note) == 1 and "1 of its 2 LabelMe file(s) have no shape labelled 'sorghum_stalk'" in note[0]
+    assert "'Sorghum_stalk' (3)" in note[0]
+    # the two spellings are two classes without --label; a pattern takes both
+    with pytest.raises(PhenoError, match="2 classes"):
+        D.find_records(tmp_path / "lm")
+    assert [len(r.shapes) for r in D.find_records(tmp_path / "lm", label="[sS]orghum_stalk").records] == [2, 3]
+    # an unlabelled LabelMe file (no shapes at all) is noted as background too
+    _labelme(tmp_path / "one", "a", ["stalk"])
+    _labelme(tmp_path / "one", "b", [])
+    ds = D.find_records(tmp_path / "one")
+    assert any("1 of its 2 LabelMe file(s) have no polygon or rectangle" in n for n in ds.notes)
 
 
 def test_mask_png_pair(tmp_path):
@@ -175,6 +209,10 @@ def test_mask_png_pair(tmp_path):
     assert [int(m.sum()) for m in s["masks"]] == [10 * 85, 15 * 70]
     with pytest.raises(PhenoError, match="--colour"):   # two colours: which one is the object?
         D.find_records(tmp_path / "cherry")
+    # a COCO file beside images/ + masks/ is not read: say so
+    (tmp_path / "cherry" / "annotations.json").write_text(json.dumps({"images": [], "annotations": []}))
+    ds = D.find_records(tmp_path / "cherry", colour="128,0,0")
+    assert any("annotations.json beside them not read" in n for n in ds.notes)
 
 
 def test_mask_pieces_within_the_merge_gap_are_one_object(tmp_path):
@@ -501,6 +539,57 @@ def test_resume_continues_exactly(tmp_path, stand_ins):
     b = torch.load(tmp_path / "b.pt.ckpt", weights_only=True)["model"]
     for k in a:
         torch.testing.assert_close(a[k], b[k], rtol=0, atol=0)
+
+
+def test_resume_refuses_other_data_and_names_only_what_the_call_changed(tmp_path, stand_ins):
+    data = write_coco_folder(tmp_path / "scene", 3)
+    other = write_coco_folder(tmp_path / "other", 4, seed=7)
+    msgs = []
+    kw = dict(lr=0.005, device="cpu", progress=False, workers=0, log=msgs.append)
+    T.train_segmenter(data, tmp_path / "a.pt", epochs=1, batch_size=1, **kw)
+    # a new run on other data under the same name says the old checkpoint stays until its first epoch ...
+    stop = []
+
+    def interrupt(msg):
+        msgs.append(msg)
+        if msg.startswith("segmenter:"):      # the data are read; killed before epoch 1 ends
+            stop.append(msg)
+            raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        T.train_segmenter(other, tmp_path / "a.pt", epochs=3, batch_size=1, **{**kw, "log": interrupt})
+    assert any("an earlier run's checkpoint) is replaced at the end of this run's first epoch" in m for m in msgs)
+    # ... and resuming that checkpoint with the new data is refused: the weights would be labelled as
+    # trained on images they never saw
+    with pytest.raises(PhenoError, match=r"a.pt.ckpt: holds a run on other images \(.*scene\) than --data gives"):
+        T.train_segmenter(other, tmp_path / "a.pt", epochs=3, resume=tmp_path / "a.pt.ckpt", **kw)
+    # resuming with its own data and the batch size left out: nothing said about the batch size
+    msgs.clear()
+    T.train_segmenter(data, tmp_path / "a.pt", epochs=2, resume=tmp_path / "a.pt.ckpt", **kw)
+    assert not any("differ from this call" in m for m in msgs) and any("at epoch 2 of 2" in m for m in msgs)
+    msgs.clear()
+    T.train_segmenter(data, tmp_path / "a.pt", epochs=3, resume=tmp_path / "a.pt.ckpt", batch_size=2, **kw)
+    assert any("using the checkpoint's batch_size" in m for m in msgs)
+    # a finished run: nothing trained, said plainly
+    msgs.clear()
+    T.train_segmenter(data, tmp_path / "b.pt", resume=tmp_path / "a.pt.ckpt", **kw)
+    assert any("its run has done 3 of 3 epoch(s), so nothing is trained" in m for m in msgs)
+
+
+def test_segmenter_on_boxes_only_fails_without_a_misleading_note(tmp_path, stand_ins):
+    folder = tmp_path / "boxes"
+    write_png(folder / "images" / "a.png", stalk_image([(5, 5, 15, 60)]))
+    write_png(folder / "images" / "b.png", stalk_image([(25, 5, 35, 60)]))
+    (folder / "annotations.json").write_text(json.dumps({
+        "images": [{"id": 1, "file_name": "a.png"}, {"id": 2, "file_name": "b.png"}],
+        "categories": [{"id": 1, "name": "stalk"}],
+        "annotations": [{"id": 1, "image_id": 1, "category_id": 1, "bbox": [5, 5, 10, 55]},
+                        {"id": 2, "image_id": 2, "category_id": 1, "bbox": [25, 5, 10, 55]}]}))
+    msgs = []
+    with pytest.raises(PhenoError, match="no object in the training images has an outline"):
+        T.train_segmenter(folder, tmp_path / "s.pt", epochs=1, device="cpu", progress=False, workers=0,
+                          val_fraction=0.5, log=msgs.append)
+    assert not any("validation images hold no outlined object" in m for m in msgs)
 
 
 def test_training_errors(tmp_path, stand_ins):

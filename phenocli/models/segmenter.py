@@ -31,6 +31,28 @@ SEGMENTER_DEFAULTS: dict = {
 }
 
 MULTIPLE = 32   # the backbone's total stride: inputs are padded to a multiple of it
+MAX_SNIP_SIDE = 1024   # px: native-size snips longer than this are scaled down (memory)
+
+
+def snip_scale(h: int, w: int, height: int | None = None, max_width: int | None = None,
+               max_side: int = MAX_SNIP_SIDE) -> float:
+    """The factor a snip of h×w px is resized by for the segmenter, in training and at run time alike.
+
+    ``height`` None (the default): the snip's own size (1.0), unless its longer side exceeds
+    ``max_side``. ``height`` given (``phenocli train segmenter --image-size``): ``height`` rows, or
+    fewer when it would then be wider than ``max_width`` (default 2·height).
+    """
+    if height:
+        return min(height / h, (max_width or 2 * height) / w)
+    return min(1.0, max_side / max(h, w))
+
+
+def snip_size_of(meta: dict) -> dict:
+    """How the weights' training resized snips, from their meta: {height, max_width, max_side, pad}
+    (height None: each snip at its own size; files from before these were recorded: the defaults)."""
+    st = (meta or {}).get("settings") or {}
+    return {"height": st.get("snip_height"), "max_width": st.get("snip_max_width"),
+            "max_side": int(st.get("snip_max_side") or MAX_SNIP_SIDE), "pad": st.get("snip_pad")}
 
 
 def _gn(c: int) -> nn.GroupNorm:
@@ -89,13 +111,25 @@ def build_segmenter(config: dict | None = None, pretrained_backbone: bool = True
 def segment(model: nn.Module, snip_bgr_uint8: np.ndarray, threshold: float = 0.5) -> np.ndarray:
     """Bool H×W mask of stalk pixels (probability above ``threshold``) for one BGR uint8 snip.
 
+    The snip is resized as the weights' training resized its snips (``model.snip_size``, set from
+    the file by :func:`phenocli.models.weights.load_weights`: its own size up to ``MAX_SNIP_SIDE``,
+    or ``--image-size`` rows) and the probabilities are resized back, so the mask is the snip's size.
     Runs in eval mode under torch.no_grad on the model's device. An empty snip gives an empty mask.
     """
     snip = np.asarray(snip_bgr_uint8)
     if snip.shape[0] == 0 or snip.shape[1] == 0:
         return np.zeros(snip.shape[:2], dtype=bool)
+    h, w = snip.shape[:2]
+    size = getattr(model, "snip_size", None) or {}
+    s = snip_scale(h, w, size.get("height"), size.get("max_width"), size.get("max_side", MAX_SNIP_SIDE))
+    nh, nw = max(1, round(h * s)), max(1, round(w * s))
+    if (nh, nw) != (h, w):
+        import cv2
+        snip = cv2.resize(snip, (nw, nh), interpolation=cv2.INTER_AREA if s < 1 else cv2.INTER_LINEAR)
     model.eval()
     with torch.no_grad():
-        logits = model(to_tensor(snip, _device(model))[None])[0, 0]
-        prob = torch.sigmoid(logits.float())
+        logits = model(to_tensor(snip, _device(model))[None])[:, :1].float()
+        if (nh, nw) != (h, w):
+            logits = F.interpolate(logits, size=(h, w), mode="bilinear", align_corners=False)
+        prob = torch.sigmoid(logits[0, 0])
     return (prob > threshold).cpu().numpy()

@@ -190,6 +190,9 @@ def load_weights(path: str | Path, kind: str, device: str | torch.device = "cpu"
         raise PhenoError(path, f"weights do not match the {kind} architecture in the file's config: {problem}")
     model.load_state_dict(state, strict=True)
     model.to(device).eval()
+    if kind == "segmenter":   # run-time snips are resized as its training resized them
+        from .segmenter import snip_size_of
+        model.snip_size = snip_size_of(obj["meta"])
     info = {"path": str(path), "sha256": sha256_file(path), "kind": kind,
             "config": obj["config"], "meta": obj["meta"]}
     return model, info

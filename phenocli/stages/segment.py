@@ -13,19 +13,24 @@ from .detect import load_model, threads_errors, use_threads  # noqa: F401  (load
 DEFAULTS = {
     "weights": "",              # segmenter weights file; empty = the shipped weights/segmenter.pt
     "threshold": 0.5,           # stalk probability above which a pixel is stalk
-    "pad_px": 4,                # context added around each box before segmenting (pixels)
+    "pad_px": None,             # context added around each box before segmenting (pixels); null: the pad the
+                                #   weights were trained with (4 for the shipped segmenter)
     "keep_existing": True,      # detections that already carry a mask keep it
     "lean_corridor": True,      # a box with a lean keeps only the mask inside its corridor (models/lean.py)
     "threads": 0,               # CPU threads for the network; 0 = the process's own (as detect.threads)
 }
 
 
+DEFAULT_PAD_PX = 4   # px: pad for weights that do not record theirs (phenocli train segmenter's --pad default)
+
+
 def validate_params(p: dict) -> list[str]:
     errs = []
     if not 0.0 < float(p.get("threshold", 0)) < 1.0:
         errs.append("threshold must be between 0 and 1")
-    if not isinstance(p.get("pad_px"), int) or p.get("pad_px") < 0:
-        errs.append("pad_px must be a whole number >= 0")
+    pad = p.get("pad_px")
+    if pad is not None and (not isinstance(pad, int) or isinstance(pad, bool) or pad < 0):
+        errs.append("pad_px must be a whole number >= 0, or null for the weights' own")
     if not isinstance(p.get("lean_corridor", True), bool):
         errs.append("lean_corridor must be true or false")
     return errs + threads_errors(p)
@@ -37,7 +42,10 @@ def segment_frame(model, image_bgr: np.ndarray, detections: list[Detection], par
     if model is not None:
         use_threads(int(params.get("threads", 0)))
     h, w = image_bgr.shape[:2]
-    pad = int(params.get("pad_px", 4))
+    pad = params.get("pad_px")
+    if pad is None:   # as the weights were trained (snips are cut with it there)
+        pad = (getattr(model, "snip_size", None) or {}).get("pad")
+    pad = int(DEFAULT_PAD_PX if pad is None else pad)
     for det in detections:
         if det.has_mask and params.get("keep_existing", True):
             continue

@@ -25,7 +25,8 @@ A **sample** is a dict::
 
 A folder that is none of these is searched a few levels down and every data set found is combined
 (``DIR/seed_1000/``, ``DIR/seed_1001/`` ...). ``label`` picks a class by name (COCO category,
-LabelMe label; default: every label is the object); ``colour`` the mask colour (default: the one
+LabelMe label) or by a shell pattern (``stalk*``) for several names; without it the labels must
+name one class, since every object trains as a stalk; ``colour`` the mask colour (default: the one
 non-black colour of the masks, an error when they have several); ``crowd`` reads COCO's iscrowd
 annotations as objects, which are otherwise skipped (CVAT's COCO export, through Datumaro, marks
 every mask as crowd, and puts the images in ``images/SUBSET/`` beside
@@ -40,7 +41,9 @@ from __future__ import annotations
 import base64
 import hashlib
 import json
+from collections import Counter
 from dataclasses import dataclass, field
+from fnmatch import fnmatchcase
 from pathlib import Path
 
 import cv2
@@ -50,6 +53,7 @@ from .. import imagefiles
 from ..detections import Detection, _check_rle, _number
 from ..errors import PhenoError
 from ..models.lean import LABEL_OF_LEAN, UPRIGHT, lean_of_mask
+from ..models.segmenter import MAX_SNIP_SIDE, snip_scale  # noqa: F401  (the run-time resize, shared)
 
 IMAGE_EXTS = (".jpg", ".jpeg", ".png", ".tif", ".tiff", ".bmp")
 MAX_DEPTH = 3            # how deep a data folder is searched for data sets
@@ -444,13 +448,30 @@ def _stated_size(height, width, path: Path, what: str) -> tuple[int, int] | None
     return size if min(size) > 0 else None
 
 
+def label_matches(name, label: str) -> bool:
+    """Whether a COCO category or LabelMe label ``name`` is the class ``label`` names: the same
+    name, or a match of it as a shell pattern (``stalk*``, ``*_stalk``)."""
+    name = str(name)
+    return name == label or fnmatchcase(name, label)
+
+
+@dataclass
+class _Tally:
+    """What the readers saw of one ``--data`` folder, for the checks and notes after reading it."""
+
+    classes: Counter = field(default_factory=Counter)       # class name -> objects labelled with it
+    bare_labelme: int = 0                                   # LabelMe files with no shape kept ...
+    labelme_files: int = 0
+    other_labels: Counter = field(default_factory=Counter)  # ... and the labels their shapes had instead
+
+
 def _coco_records(path: Path, data: dict, root: Path, label: str | None, notes: list[str],
-                  crowd_objects: bool = False) -> list[Record]:
+                  crowd_objects: bool = False, tally: _Tally | None = None) -> list[Record]:
     images = data["images"]
     cats = {c.get("id"): str(c.get("name")) for c in data.get("categories", []) if isinstance(c, dict)}
     keep_cats = None
     if label is not None:
-        keep_cats = {i for i, n in cats.items() if n == label}
+        keep_cats = {i for i, n in cats.items() if label_matches(n, label)}
         if not keep_cats:
             raise PhenoError(path, f"has no category '{label}' (it has: {', '.join(sorted(cats.values())) or 'none'})")
     by_id: dict = {}
@@ -488,6 +509,9 @@ def _coco_records(path: Path, data: dict, root: Path, label: str | None, notes: 
                                    "image_id that is not listed")
         if keep_cats is not None and ann.get("category_id") not in keep_cats:
             continue
+        if tally is not None:
+            cid = ann.get("category_id")
+            tally.classes[cats.get(cid, f"category id {cid}")] += 1
         ann_id = ann.get("id", k)
         if ann.get("iscrowd", 0) and not crowd_objects:
             crowd += 1
@@ -547,7 +571,8 @@ def _coco_records(path: Path, data: dict, root: Path, label: str | None, notes: 
     return out
 
 
-def _labelme_record(path: Path, data: dict, root: Path, label: str | None, notes: list[str]) -> Record | None:
+def _labelme_record(path: Path, data: dict, root: Path, label: str | None, notes: list[str],
+                    tally: _Tally | None = None) -> Record | None:
     ip_text = str(data.get("imagePath") or "").replace("\\", "/")
     ip = path.parent / ip_text if ip_text else None
     if ip is None or not ip.is_file():
@@ -562,10 +587,12 @@ def _labelme_record(path: Path, data: dict, root: Path, label: str | None, notes
             ip = path.with_suffix(".png")
     groups: dict = {}
     skipped: dict[str, int] = {}
+    others: Counter = Counter()
     for k, s in enumerate(data["shapes"]):
         if not isinstance(s, dict):
             raise PhenoError(path, f"shape {k} is not an object")
-        if label is not None and s.get("label") != label:
+        if label is not None and not label_matches(s.get("label"), label):
+            others[str(s.get("label"))] += 1
             continue
         kind = s.get("shape_type") or "polygon"
         try:
@@ -578,6 +605,8 @@ def _labelme_record(path: Path, data: dict, root: Path, label: str | None, notes
             continue
         gid = s.get("group_id")
         key = (s.get("label"), gid) if gid is not None else ("#", k)
+        if key not in groups and tally is not None:
+            tally.classes[str(s.get("label"))] += 1
         groups.setdefault(key, []).append((kind, pts))
     for kind, n in skipped.items():
         notes.append(f"{path}: {n} '{kind}' shape(s) skipped (only polygons and rectangles are read)")
@@ -591,6 +620,11 @@ def _labelme_record(path: Path, data: dict, root: Path, label: str | None, notes
         x1, y1 = allpts.min(0)
         x2, y2 = allpts.max(0)
         shapes.append((Detection(k, float(x1), float(y1), float(x2), float(y2), 1.0, polys or None), bool(polys)))
+    if tally is not None:
+        tally.labelme_files += 1
+        if not shapes:
+            tally.bare_labelme += 1
+            tally.other_labels.update(others)
     size = None
     if data.get("imageHeight") and data.get("imageWidth"):
         size = _stated_size(data["imageHeight"], data["imageWidth"], path, "imageWidth and imageHeight")
@@ -663,6 +697,11 @@ def _scan(folder: Path, root: Path, depth: int, opts: dict, found: list, notes: 
         recs = _mask_records(*layout, root, opts["colour"], opts["tolerance"], opts["min_area"],
                              opts["merge_gap"], notes)
         found.append((layout[1], "mask PNGs", recs))
+        beside = _coco_candidates(folder) or sorted(p for p in folder.glob("*.json") if not p.name.startswith("."))
+        if beside:
+            notes.append(f"{folder}: read as {layout[0].name}/ + {layout[1].name}/; {beside[0].name}"
+                         f"{f' and {len(beside) - 1} other JSON file(s)' if len(beside) > 1 else ''} beside them "
+                         "not read (give the JSON as --data to train on it instead)")
         return
     jsons = _coco_candidates(folder) or sorted(p for p in folder.glob("*.json") if not p.name.startswith("."))
     labelme = []
@@ -671,10 +710,11 @@ def _scan(folder: Path, root: Path, depth: int, opts: dict, found: list, notes: 
         data = _read_json(p)
         kind = json_kind(data)
         if kind == "coco":
-            found.append((p, "COCO", _coco_records(p, data, root, opts["label"], notes, opts["crowd"])))
+            found.append((p, "COCO", _coco_records(p, data, root, opts["label"], notes, opts["crowd"],
+                                                   opts["tally"])))
             any_here = True
         elif kind == "labelme":
-            labelme.append(_labelme_record(p, data, root, opts["label"], notes))
+            labelme.append(_labelme_record(p, data, root, opts["label"], notes, opts["tally"]))
             any_here = True
         else:
             unknown.append(p)
@@ -722,8 +762,9 @@ def find_records(data: str | Path | list, *, label: str | None = None, colour=No
     root = Path(data)
     if int(merge_gap) < 0:
         raise PhenoError(None, f"merge gap must be >= 0 px, got {merge_gap!r}")
+    tally = _Tally()
     opts = {"label": label, "colour": parse_colour(colour), "tolerance": int(tolerance), "min_area": int(min_area),
-            "merge_gap": int(merge_gap), "crowd": bool(crowd)}
+            "merge_gap": int(merge_gap), "crowd": bool(crowd), "tally": tally}
     found: list = []
     notes: list[str] = []
     unknown: list[Path] = []
@@ -735,9 +776,9 @@ def find_records(data: str | Path | list, *, label: str | None = None, colour=No
                              "is not a label file: give a COCO or LabelMe JSON, or a folder")
         base = root.parent.parent if root.parent.name in ("truth", "annotations") else root.parent
         if kind == "coco":
-            found.append((root, "COCO", _coco_records(root, d, base, label, notes, opts["crowd"])))
+            found.append((root, "COCO", _coco_records(root, d, base, label, notes, opts["crowd"], tally)))
         else:
-            found.append((root, "LabelMe", [_labelme_record(root, d, base, label, notes)]))
+            found.append((root, "LabelMe", [_labelme_record(root, d, base, label, notes, tally)]))
     elif root.is_dir():
         if not any(p for p in root.iterdir() if not p.name.startswith(".")):
             raise PhenoError(root, "folder is empty: no labelled images")
@@ -759,6 +800,23 @@ def find_records(data: str | Path | list, *, label: str | None = None, colour=No
                                       "its colour (--colour R,G,B)")
     if label is not None and not any(r.shapes for r in records if r.fmt != "masks"):
         raise PhenoError(found[0][0], f"no object is labelled '{label}'")
+    if label is None and len(tally.classes) > 1:
+        # every object trains as the one class: leaves or panicles labelled beside the stalks would
+        # become stalks
+        named = ", ".join(f"'{n}' ({c})" for n, c in tally.classes.most_common(6))
+        more = f" and {len(tally.classes) - 6} more" if len(tally.classes) > 6 else ""
+        raise PhenoError(root, f"labels objects of {len(tally.classes)} classes ({named}{more}), which would all "
+                               "train as one: give --label NAME, or a pattern such as 'stalk*' for several names")
+    if tally.bare_labelme:
+        if label is None:
+            notes.append(f"{root}: {tally.bare_labelme} of its {tally.labelme_files} LabelMe file(s) have no "
+                         "polygon or rectangle and train as showing none (background); leave out any that "
+                         "were simply not labelled")
+        else:
+            instead = ", ".join(f"'{n}' ({c})" for n, c in tally.other_labels.most_common(4))
+            notes.append(f"{root}: {tally.bare_labelme} of its {tally.labelme_files} LabelMe file(s) have no shape "
+                         f"labelled '{label}' and train as showing none (background)"
+                         + (f"; their shapes are labelled {instead}" if instead else ""))
     _check_unique(records)
     sources = [{"path": str(p), "format": f, "images": len(recs),
                 "objects": None if f == "mask PNGs" else sum(len(r.shapes) for r in recs)} for p, f, recs in found]
@@ -894,22 +952,6 @@ def snips_of(item, pad: int = 4) -> list[dict]:
             s["name"] = f"{name}#{k}"
             out.append(s)
     return out
-
-
-MAX_SNIP_SIDE = 1024   # px: native-size snips longer than this are scaled down (memory)
-
-
-def snip_scale(h: int, w: int, height: int | None = None, max_width: int | None = None,
-               max_side: int = MAX_SNIP_SIDE) -> float:
-    """The factor a snip of h×w px is resized by for the segmenter.
-
-    ``height`` None (the default): the snip's own size (1.0), as ``phenocli.models.segmenter.segment``
-    sees it, unless its longer side exceeds ``max_side``. ``height`` given: ``height`` rows, or
-    fewer when it would then be wider than ``max_width`` (default 2·height).
-    """
-    if height:
-        return min(height / h, (max_width or 2 * height) / w)
-    return min(1.0, max_side / max(h, w))
 
 
 def resize_snip(image: np.ndarray, mask: np.ndarray | None, height: int | None = None,

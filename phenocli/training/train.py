@@ -43,6 +43,7 @@ Choices:
 from __future__ import annotations
 
 import argparse
+import inspect
 import json
 import math
 import os
@@ -275,10 +276,15 @@ def _train(kind: str, data, out, *, epochs, batch_size, lr, device, resume, val_
     ckpt = None
     if resume is not None:
         ckpt = _load_checkpoint(resume, kind)
-        differ = [k for k, v in ckpt["settings"].items() if settings.get(k) is not None and settings[k] != v]
+        # only what this call set itself: a setting left at its default is not a wish to change the run
+        unset = _call_defaults(kind)
+        differ = [k for k, v in ckpt["settings"].items()
+                  if k in unset and settings.get(k) != unset[k] and settings.get(k) != v]
         settings = dict(ckpt["settings"])
         if differ:
             log(f"resuming: using the checkpoint's {', '.join(differ)} (they differ from this call's)")
+    elif ckpt_path.is_file():
+        log(f"note: {ckpt_path} (an earlier run's checkpoint) is replaced at the end of this run's first epoch")
 
     if kind == "detector":
         s_opt, s_lr, s_wd = "sgd", 0.0025 * settings["batch_size"], 1e-4
@@ -358,9 +364,19 @@ def _train(kind: str, data, out, *, epochs, batch_size, lr, device, resume, val_
         history = list(ckpt["history"])
         resumed = list(ckpt.get("resumed", [])) + [{"from": str(resume), "at_epoch": start + 1,
                                                    "command": list(sys.argv)}]
-        if ckpt.get("val_names") != [r.name for r in val_recs]:
-            log("note: the data differ from the checkpoint's (other images or another split)")
-        log(f"resuming from {resume} at epoch {start + 1} of {epochs}")
+        other = ckpt.get("val_names") != [r.name for r in val_recs] or \
+            ckpt.get("train_names", [r.name for r in train_recs]) != [r.name for r in train_recs]
+        if other:
+            # weights trained on one set and labelled as trained on another would mislead: a new run
+            # on other data starts from these weights with --init instead
+            was = f" ({', '.join(ckpt['data'])})" if ckpt.get("data") else ""
+            raise PhenoError(resume, f"holds a run on other images{was} than --data gives: resume it with its own "
+                                     f"data, or start a new run from its weights with --init {out}")
+        if start >= epochs:   # a finished run: its model (the last epoch's, or the best) is written as it is
+            log(f"{resume}: its run has done {start} of {epochs} epoch(s), so nothing is trained (--epochs N, more "
+                f"than {start}, trains on); {out} is written from it (kept: {keep})")
+        else:
+            log(f"resuming from {resume} at epoch {start + 1} of {epochs}")
 
     # data sets
     scales = None
@@ -389,13 +405,13 @@ def _train(kind: str, data, out, *, epochs, batch_size, lr, device, resume, val_
         aug_field = aug.field if aug is not None else None
         height, mw = settings["image_size"], settings["max_width"]
         train_ds = SnipDataset(train_recs, settings["pad"], height, mw, aug, settings["seed"], progress)
+        if not len(train_ds):
+            raise PhenoError(ds.sources[0]["path"], "no object in the training images has an outline: the "
+                                                    "segmenter needs polygons, RLE or mask PNGs, not boxes only")
         val_snips = [sn for r in val_recs for sn in snips_of(r, settings["pad"])]
         if not val_snips and val_recs is not train_recs:
             log("note: the validation images hold no outlined object: validating on the training snips")
             val_snips = [sn for r in train_recs for sn in snips_of(r, settings["pad"])]
-        if not len(train_ds):
-            raise PhenoError(ds.sources[0]["path"], "no object in the training images has an outline: the "
-                                                    "segmenter needs polygons, RLE or mask PNGs, not boxes only")
         collate, loss_fn = snip_collate, engine.segmentation_loss
         select, show = "iou", ("iou", "precision", "recall", "f1")
         n_train_obj = len(train_ds)
@@ -422,7 +438,7 @@ def _train(kind: str, data, out, *, epochs, batch_size, lr, device, resume, val_
         kept_epoch, kept_metrics = kept()
         return _plain({
             "kind": kind, "command": list(sys.argv), "phenocli": __version__, "torch": torch.__version__,
-            "data": [str(Path(d).resolve()) for d in (data if isinstance(data, (list, tuple)) else [data])],
+            "data": _data_paths(data),
             "sources": ds.sources,
             "images": {"total": len(ds.records), "train": len(train_recs), "val": len(val_recs)},
             "validated_on_training_images": val_recs is train_recs,
@@ -488,6 +504,7 @@ def _train(kind: str, data, out, *, epochs, batch_size, lr, device, resume, val_
             "best": best, "best_epoch": best_epoch, "best_metrics": best_metrics,
             "best_state": None if best_epoch == epoch else best_state, "history": history,
             "settings": settings, "val_names": [r.name for r in val_recs], "resumed": resumed,
+            "train_names": [r.name for r in train_recs], "data": _data_paths(data),
         })
         log(f"epoch {epoch + 1}/{epochs}  loss {stats['loss']:.4f}  lr {stats['lr']:.2e}  val {_fmt(metrics, show)}"
             f"{'  (best)' if improved else ''}  {time.time() - t0:.1f} s")
@@ -508,6 +525,20 @@ def _train(kind: str, data, out, *, epochs, batch_size, lr, device, resume, val_
             "kept_epoch": None if kept_epoch is None else kept_epoch + 1,
             "epochs_run": last + 1, "weights": str(out), "checkpoint": str(ckpt_path), "sha256": sha,
             "train_images": len(train_recs), "val_images": len(val_recs), "history": history}
+
+
+def _data_paths(data) -> list[str]:
+    """The ``--data`` folders or files as absolute paths (what a run's meta and checkpoint record)."""
+    return [str(Path(d).resolve()) for d in (data if isinstance(data, (list, tuple)) else [data])]
+
+
+def _call_defaults(kind: str) -> dict:
+    """The settings a train_detector / train_segmenter call gets when it leaves them out, by settings key."""
+    fn = train_detector if kind == "detector" else train_segmenter
+    d = {k: v.default for k, v in inspect.signature(fn).parameters.items() if v.default is not inspect.Parameter.empty}
+    d["pretrained_backbone"] = d.pop("pretrained")
+    d.setdefault("pad", None)
+    return d
 
 
 def _printer(progress: bool):
@@ -616,7 +647,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--image-size", type=int, default=None,
                     help="detector: shorter image side inside the model (480); segmenter: resize snips to "
                          "this height (default: keep their size)")
-    ap.add_argument("--label", default=None, help="class name to train on (COCO category / LabelMe label)")
+    ap.add_argument("--label", default=None,
+                    help="class to train on: a COCO category or LabelMe label, or a shell pattern such as 'stalk*' "
+                         "(needed when the labels name more than one class)")
     ap.add_argument("--colour", default=None, help="mask PNGs: the object's colour R,G,B, e.g. 128,0,0")
     ap.add_argument("--tolerance", type=int, default=0, help="mask PNGs: colour tolerance per channel")
     ap.add_argument("--min-area", type=int, default=64, help="mask PNGs: smallest object in px")
