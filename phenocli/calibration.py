@@ -324,6 +324,19 @@ def _load_directory(directory: Path) -> StereoCalibration:
     )
 
 
+def unused_calibrations(directory: Path | str, calib: StereoCalibration) -> list[Path]:
+    """The other calibration files in ``directory`` that loading it passed over for ``calib``'s (a
+    ROS pair wins over stereo.yaml, which wins over calib.yaml): two calibrations of one rig in one
+    folder may disagree, and which one a run used should not be a surprise."""
+    directory = Path(directory)
+    if not directory.is_dir():
+        return []
+    names = [f"left{s}" for s in _ROS_SUFFIXES] + [f"right{s}" for s in _ROS_SUFFIXES] + list(_SINGLE_FILE_NAMES)
+    used = {Path(f).resolve() for f in calib.files}
+    return [directory / n for n in dict.fromkeys(names)
+            if (directory / n).is_file() and (directory / n).resolve() not in used]
+
+
 def _load_file(path: Path) -> StereoCalibration:
     doc, data = _read_document(path)
     form = _detect_form(path, doc)

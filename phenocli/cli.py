@@ -74,8 +74,13 @@ def _run(pipeline_ref: str, input: Path, out: Path, calib, detections, sets, for
     from .bags.batch import bag_inputs, dry_run_lines, prepare_bags, write_batch_failures
     from .pipeline import load_pipeline, parse_override
     try:
-        overrides = [parse_override(s) for s in (sets or [])] + (extra or [])
-        pipeline = load_pipeline(pipeline_ref, overrides)
+        from_set = [parse_override(s) for s in (sets or [])]
+        for stage, param, value, said in extra or []:
+            clash = [v for st, pa, v in from_set if (st, pa) == (stage, param) and v != value]
+            if clash:
+                raise PhenoError(None, f"{said} and --set {stage}.{param}={clash[-1]} set the same thing to two "
+                                       "values: give one")
+        pipeline = load_pipeline(pipeline_ref, from_set + (extra or []))
         bags = bag_inputs(input)
         if bags is None:
             _run_folder(pipeline, input, out, calib, detections, force, dry_run, overlays, quiet)
@@ -199,24 +204,24 @@ def count(input: Path = InputArg, out: Path = OutOpt, detections: Optional[Path]
                                                    tolerance_s=tolerance, position=position, base_frame=base_frame))
 
 
-def _option_override(option: str, stage: str, param: str, value) -> tuple[str, str, object]:
+def _option_override(option: str, stage: str, param: str, value) -> tuple[str, str, object, str]:
     """An option's setting as a pipeline override, checked by the stage's own rules first so that a
     bad value is blamed on the option the user typed (not on --set or the pipeline file)."""
     spec = STAGES[stage]
     problems = [e for e in spec.validate({**spec.defaults, param: value}) if e.startswith(param)]
     if problems:
         _fatal(PhenoError(None, f"{option} {value}: {problems[0]}"))
-    return stage, param, value
+    return stage, param, value, f"{option} {value}"
 
 
-def _model_overrides(detector, segmenter, rotate90) -> list[tuple[str, str, object]]:
+def _model_overrides(detector, segmenter, rotate90) -> list[tuple[str, str, object, str]]:
     extra = []
     if detector is not None:
-        extra.append(("detect", "weights", str(detector)))
+        extra.append(("detect", "weights", str(detector), f"--detector {detector}"))
     if segmenter is not None:
-        extra.append(("segment", "weights", str(segmenter)))
+        extra.append(("segment", "weights", str(segmenter), f"--segmenter {segmenter}"))
     if rotate90:
-        extra.append(("detect", "rotate90", True))
+        extra.append(("detect", "rotate90", True, "--rotate90"))
     return extra
 
 

@@ -82,7 +82,8 @@ class Pipeline:
         """
         from . import __version__
         h = hashlib.sha256(f"phenocli {__version__}|{extra}".encode())
-        h.update(json.dumps([stage, self.params(stage)], sort_keys=True, default=str).encode())
+        keyed = {k: v for k, v in (self.params(stage) or {}).items() if k not in SPEED_ONLY}
+        h.update(json.dumps([stage, keyed], sort_keys=True, default=str).encode())
         for dep in STAGE_INPUTS.get(stage, ()):
             if self.params(dep) is not None:
                 h.update(self.stage_key(dep, (_extras or {}).get(dep, ""), _extras).encode())
@@ -92,6 +93,10 @@ class Pipeline:
         """{stage: stage_key} for every stage, ``extras`` giving each stage's file hashes."""
         return {n: self.stage_key(n, extras.get(n, ""), extras) for n, _ in self.stages}
 
+
+# Settings that change how fast a stage runs, not what it finds (torch's thread count: the same
+# boxes and masks to float rounding), so changing them does not make earlier outputs stale.
+SPEED_ONLY = frozenset({"threads"})
 
 # Which earlier stages' outputs each stage reads. The detector sees only the images; the segmenter
 # the boxes; widths the disparity, boxes and masks; counts the widths (and through them the rest).
@@ -208,6 +213,7 @@ def pipeline_from_dict(doc, source: str, overrides=None) -> Pipeline:
     for k in sorted(unknown_top):
         errors.append(f"unknown top-level key '{k}' (expected name, description, stages)")
     raw: list[tuple[str, dict]] = []
+    index: list[int] = []     # each kept stage's place in the file's list, for messages
     for i, entry in enumerate(doc["stages"]):
         if isinstance(entry, str):
             entry = {entry: {}}
@@ -226,17 +232,26 @@ def pipeline_from_dict(doc, source: str, overrides=None) -> Pipeline:
             errors.append(f"stages[{i}].{name}: parameters must be a mapping")
             continue
         raw.append((name, dict(params)))
+        index.append(i)
     names = [n for n, _ in raw]
     for n in set(names):
         if names.count(n) > 1:
             errors.append(f"stage '{n}' appears {names.count(n)} times")
+    # the stages' order is the file's, whatever --set says
+    if "count" in names and ("width" not in names or names.index("count") < names.index("width")):
+        errors.append("stage 'count' needs 'width' before it (it counts the stalks that 'width' locates)")
+    order = [n for n in ("disparity", "detect", "segment", "width", "count") if n in names]
+    if [n for n in names if n in order] != order:
+        errors.append(f"stages must run in the order {' → '.join(order)}")
     file_errors = list(errors)
-    for i, (name, params) in enumerate(copy.deepcopy(raw)):   # the file's own problems, before any --set
+    for i, (name, params) in zip(index, copy.deepcopy(raw)):   # the file's own problems, before any --set
         merged = _merge_checked(STAGES[name].defaults, params, f"stages[{i}].{name}", file_errors, STAGES[name].words)
         file_errors.extend(f"stages[{i}].{name}: {e}" for e in STAGES[name].validate(merged))
-    for stage, param, value in overrides or []:
+    for stage, param, value, *origin in overrides or []:
+        # an override from a command option (--height-cm 25) carries that option's words, to blame it
+        said = origin[0] if origin else f"--set {stage}.{param}"
         if stage not in names:
-            errors.append(f"--set {stage}.{param}: this pipeline has no stage '{stage}' (it has {', '.join(names)})")
+            errors.append(f"{said}: this pipeline has no stage '{stage}' (it has {', '.join(names)})")
             continue
         target = raw[names.index(stage)][1]
         parts = param.split(".")
@@ -248,19 +263,16 @@ def pipeline_from_dict(doc, source: str, overrides=None) -> Pipeline:
         else:
             target[parts[-1]] = value
     resolved = []
-    for i, (name, params) in enumerate(raw):
+    for i, (name, params) in zip(index, raw):
         merged = _merge_checked(STAGES[name].defaults, params, f"stages[{i}].{name}", errors, STAGES[name].words)
         errors.extend(f"stages[{i}].{name}: {e}" for e in STAGES[name].validate(merged))
         resolved.append((name, merged))
-    if "count" in names and ("width" not in names or names.index("count") < names.index("width")):
-        errors.append("stage 'count' needs 'width' before it (it counts the stalks that 'width' locates)")
-    order = [n for n in ("disparity", "detect", "segment", "width", "count") if n in names]
-    if [n for n in names if n in order] != order:
-        errors.append(f"stages must run in the order {' → '.join(order)}")
     if errors:
         # a problem only a --set brought is the command line's, not the pipeline file's
         from_set = [e for e in errors if e not in file_errors]
         if from_set and len(from_set) == len(errors):
+            if all(e.startswith("--") and not e.startswith("--set ") for e in from_set):   # a command option's
+                raise PhenoError(None, "; ".join(from_set))
             raise PhenoError(None, "invalid --set: " + "; ".join(re.sub(r"^(--set |stages\[\d+\]\.)", "", e)
                                                                  for e in from_set))
         raise PhenoError(source, "invalid pipeline:\n  " + "\n  ".join(
@@ -269,12 +281,24 @@ def pipeline_from_dict(doc, source: str, overrides=None) -> Pipeline:
 
 
 def _param_comments(module) -> dict[str, str]:
-    """The one-line comments written beside each parameter in a stage module's DEFAULTS, keyed by
-    name (per module: two stages' parameters of one name mean different things)."""
+    """The comments written beside each parameter in a stage module's DEFAULTS, keyed by name (per
+    module: two stages' parameters of one name mean different things). A comment continued on the
+    comment-only lines below it is joined into one, so the template never stops mid-sentence."""
     import inspect
     found: dict[str, str] = {}
-    for m in re.finditer(r'^\s*"(\w+)":[^#\n]*#\s*(.+)$', inspect.getsource(module), re.M):
-        found.setdefault(m.group(1), m.group(2).strip())
+    key = None
+    for line in inspect.getsource(module).splitlines():
+        m = re.match(r'^\s*"(\w+)":[^#]*#\s*(.+)$', line)
+        if m:
+            key = m.group(1) if m.group(1) not in found else None
+            if key:
+                found[key] = m.group(2).strip()
+            continue
+        more = re.match(r"^\s+#\s*(.+)$", line)
+        if key and more:
+            found[key] += " " + more.group(1).strip()
+        else:
+            key = None
     return found
 
 

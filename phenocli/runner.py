@@ -20,7 +20,7 @@ from tqdm import tqdm
 
 from . import disparity_io
 from .atomic import Throttled, atomic_write_bytes, check_out_folder
-from .calibration import StereoCalibration, load_calibration
+from .calibration import StereoCalibration, load_calibration, unused_calibrations
 from .detections import Detection, load_detections, read_frame_detections, write_coco, write_frame_detections
 from .errors import FrameError, PhenoError
 from .imagefiles import bit_depth, read_raw, to_bgr8
@@ -115,6 +115,11 @@ class Run:
         self.calib = load_calibration(calib_path)
         self._check_image_size()
         self.warnings: list[str] = []
+        passed_over = unused_calibrations(calib_path, self.calib)
+        if passed_over:
+            self._warn(f"{calib_path}: using {' + '.join(p.name for p in self.calib.files)}; "
+                       f"{', '.join(p.name for p in passed_over)} beside it not read (keep one calibration per "
+                       "folder, or pass the file with --calib)")
         self.reused_disparity: dict[str, dict] = {}   # settings of cached disparity a pipeline without the stage read
         self.detections: dict[str, list[Detection]] | None = None
         self.det_sha = ""
@@ -400,6 +405,11 @@ class Run:
         atomic_write_csv(stalks, self.out / "stalks.csv")
         self.result.outputs.append(self.out / "stalks.csv")
         self._warn_no_ground(stalks)
+        outside = stalks[stalks["status"] == "outside_image"]
+        if len(outside):
+            self._warn(f"{self.opts.detections or 'detections'}: {len(outside)} box(es) lie wholly outside their "
+                       f"frame, e.g. in {outside['frame'].iloc[0]} (status outside_image): made for frames of "
+                       "another size?")
         params = self.pipeline.params("count")
         if params is None:
             return
@@ -484,15 +494,23 @@ class Run:
         ], columns=FAILURE_COLUMNS)
         atomic_write_csv(fail, self.out / "failures.csv")
         listing = [p for f in frames for p in (f.left, f.right, f.disparity, f.depth) if p is not None]
+        # paths as absolute ones: a cron job's working folder is not recorded, and provenance must
+        # find the files again (the hashes say whether they are still the same)
+        config = self.pipeline.to_dict()
+        if Path(config["source"]).is_file():
+            config["source"] = str(Path(config["source"]).resolve())
+        calibration = self.calib.to_dict()
+        calibration["files"] = [str(Path(f).resolve()) for f in calibration["files"]]
         prov = provenance(
-            config=self.pipeline.to_dict(),
-            weights={kind: {"path": str(info["path"]), "sha256": info["sha256"]} for kind, (_, info) in self.models.items()},
-            calibration=self.calib.to_dict(),
+            config=config,
+            weights={kind: {"path": str(Path(info["path"]).resolve()), "sha256": info["sha256"]}
+                     for kind, (_, info) in self.models.items()},
+            calibration=calibration,
             inputs={
                 "folder": str(self.disc.root.resolve()),
                 "frames": len(frames),
                 "listing_sha256": sha256_listing(listing, self.disc.root),
-                "detections": str(self.opts.detections) if self.opts.detections else None,
+                "detections": str(Path(self.opts.detections).resolve()) if self.opts.detections else None,
                 "detections_sha256": self.det_sha or None,
                 "frames_csv_sha256": sha256_file(self.disc.frames_csv) if self.disc.frames_csv else None,
                 "plots_csv_sha256": sha256_file(self.disc.plots_csv) if self.disc.plots_csv else None,
@@ -508,6 +526,19 @@ class Run:
         atomic_write_json(prov, self.out / "run.json")
         return self.result
 
+    def _dry_disparity(self, f: Frame) -> str:
+        """Where a frame's disparity would come from, as :meth:`_disparity` decides ('' when the
+        pipeline reads none)."""
+        if self.pipeline.params("disparity") is None and self.pipeline.params("width") is None:
+            return ""
+        if f.disparity or f.depth:
+            return "disparity from input"
+        if self.pipeline.params("disparity") is not None:
+            return "disparity computed"
+        if self._disparity_out(f).exists():
+            return "disparity from an earlier run"
+        return "no disparity: will fail (no disparity/ or depth/ file, and no disparity stage)"
+
     def dry_run_lines(self) -> list[str]:
         lines = [f"input {self.disc.root}: {len(self.disc.frames)} frame(s), calibration {self.calib.form} "
                  f"({', '.join(map(str, self.calib.files))})"]
@@ -515,9 +546,10 @@ class Run:
         per_frame = [n for n, _ in self.pipeline.stages if n in PER_FRAME]
         for f in self.disc.frames:
             done = per_frame and all(self._is_done(n, f) for n in per_frame)
-            src = "disparity from input" if f.disparity or f.depth else "disparity computed"
-            dets = "" if self.detections is None else f", {len(self.detections.get(f.name, []))} detection(s)"
-            lines.append(f"  {'skip (done)' if done else 'process'}  {f.name}  [{src}{dets}]")
+            src = self._dry_disparity(f)
+            dets = "" if self.detections is None else f"{len(self.detections.get(f.name, []))} detection(s)"
+            what = ", ".join(x for x in (src, dets) if x)
+            lines.append(f"  {'skip (done)' if done else 'process'}  {f.name}" + (f"  [{what}]" if what else ""))
         for s in self.disc.skipped:
             lines.append(f"  skip  {s.path}: {s.reason}")
         return lines

@@ -1,6 +1,8 @@
 """The command line end to end on a constructed input folder: reports, reruns, bad input."""
 
 import json
+import os
+import shutil
 from pathlib import Path
 
 import cv2
@@ -12,6 +14,7 @@ from typer.testing import CliRunner
 from constructed import write_input_folder
 from phenocli import __version__
 from phenocli.cli import app
+from phenocli.pipeline import shipped
 
 runner = CliRunner()
 
@@ -219,7 +222,17 @@ def test_dry_run_lists_work_and_skips(folder):
     r = invoke("width", inp, "-d", coco, "-o", out, "--dry-run")
     assert r.exit_code == 0
     assert "process  f0" in r.output and "orphan.png: no right image" in r.output
+    assert "f0  [disparity from input, 1 detection(s)]" in r.output
     assert not out.exists()
+    # a pipeline without the disparity stage and no disparity files: the dry run says the frames will fail
+    shutil.rmtree(inp / "disparity")
+    nodisp = out.parent / "nodisp.yaml"
+    nodisp.write_text("stages:\n  - width: {}\n  - count: {}\n")
+    r = invoke("run", nodisp, inp, "-d", coco, "-o", out, "--dry-run")
+    assert r.exit_code == 0 and "f0  [no disparity: will fail" in r.output
+    # the detect stage reads no disparity: none is mentioned
+    r = invoke("detect", inp, "-o", out, "--dry-run")
+    assert r.exit_code == 0 and "disparity" not in r.output.split("\n", 1)[1]
 
 
 def test_config_template_and_check(tmp_path):
@@ -622,6 +635,46 @@ def test_a_bad_option_is_blamed_on_the_option(folder, args, expected):
     inp, coco, out = folder
     r = invoke(args[0], inp, "-d", coco, "-o", out, "-q", *args[1:])
     assert r.exit_code == 2 and r.output.strip() == expected and not out.exists()
+
+
+def test_an_option_and_a_set_of_one_setting_must_agree_and_an_option_is_blamed_by_name(folder, tmp_path):
+    inp, coco, out = folder
+    r = invoke("width", inp, "-d", coco, "-o", out, "-q", "--height-cm", "25", "--set", "width.height_cm=40")
+    assert r.exit_code == 2 and not out.exists()
+    assert r.output.strip() == ("phenocli: --height-cm 25.0 and --set width.height_cm=40 set the same thing to two "
+                                "values: give one")
+    # the same value twice is no conflict
+    assert invoke("width", inp, "-d", coco, "-o", out, "-q", "--height-cm", "25", "--set",
+                  "width.height_cm=25").exit_code == 0
+    # an option for a stage that the pipeline file lacks names the option, not --set
+    (tmp_path / "p.yaml").write_text("stages:\n  - disparity: {}\n")
+    r = invoke("width", inp, "-d", coco, "-o", tmp_path / "o2", "-q", "--config", tmp_path / "p.yaml",
+               "--height-cm", "25")
+    assert r.exit_code == 2 and r.output.strip().startswith("phenocli: --height-cm 25.0: this pipeline has no stage 'width'")
+
+
+def test_a_calibration_passed_over_in_its_folder_is_named(folder):
+    inp, coco, out = folder
+    cal = inp / "calibration"
+    (cal / "stereo.yaml").write_text((cal / "calib.yaml").read_text())   # stereo.yaml wins over calib.yaml
+    r = invoke("width", inp, "-d", coco, "-o", out, "-q")
+    assert r.exit_code == 0, r.output
+    run = json.loads((out / "run.json").read_text())
+    assert run["calibration"]["files"] == [str(cal / "stereo.yaml")]
+    assert any(w.endswith("using stereo.yaml; calib.yaml beside it not read (keep one calibration per folder, "
+                          "or pass the file with --calib)") for w in run["result"]["warnings"])
+
+
+def test_provenance_records_absolute_paths_for_a_run_given_relative_ones(folder, monkeypatch):
+    inp, coco, out = folder
+    monkeypatch.chdir(inp.parent)
+    (inp.parent / "mine.yaml").write_text(shipped("width").read_text())
+    r = invoke("width", "in", "-d", os.path.relpath(coco, inp.parent), "-o", "out", "-q", "--config", "mine.yaml")
+    assert r.exit_code == 0, r.output
+    run = json.loads((out / "run.json").read_text())
+    assert run["inputs"]["detections"] == str(coco.resolve())
+    assert run["calibration"]["files"] == [str((inp / "calibration" / "calib.yaml").resolve())]
+    assert run["config"]["source"] == str((inp.parent / "mine.yaml").resolve())
 
 
 def test_a_run_that_finds_no_ground_says_so(folder):

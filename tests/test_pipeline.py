@@ -26,6 +26,9 @@ def test_template_lists_every_parameter_as_the_width_pipeline_runs_and_is_itself
     assert "# smallest disparity searched" in text
     seg = text[text.index("- segment:"):text.index("- width:")]
     assert "segmenter weights file" in seg and "detector weights" not in seg   # each stage's own comments
+    # a comment continued on the next source line comes whole, not cut mid-sentence
+    p2 = next(line for line in text.splitlines() if line.strip().startswith("p2:"))
+    assert p2.endswith("(OpenCV-sample 8/32; higher smooths more but also rounds off stalk edges)")
 
 
 def test_all_errors_reported_at_once():
@@ -85,6 +88,9 @@ def test_stage_key_changes_with_the_parameters_of_the_stages_it_reads():
     assert a.stage_key("segment") != d.stage_key("segment") and a.stage_key("disparity") == d.stage_key("disparity")
     # boxes made by `phenocli detect` are the width pipeline's boxes: the same key in both
     assert load_pipeline("detect").stage_key("detect") == a.stage_key("detect")
+    # a thread count changes the speed, not the boxes: no stage's outputs go stale with it
+    t = load_pipeline("width", [parse_override("detect.threads=1"), parse_override("segment.threads=1")])
+    assert t.stage_keys({}) == a.stage_keys({}) and t.params("detect")["threads"] == 1
 
 
 def test_bad_yaml_names_the_line(tmp_path):
@@ -124,3 +130,16 @@ def test_ground_and_width_settings_out_of_range_are_refused(setting, expected):
     with pytest.raises(PhenoError) as exc:
         load_pipeline("width", [parse_override(setting)])
     assert expected in str(exc.value) and "\n" not in str(exc.value)
+
+
+def test_a_pipeline_files_own_order_is_blamed_on_the_file_with_its_own_indices(tmp_path):
+    p = tmp_path / "order.yaml"
+    p.write_text("stages:\n  - width: {}\n  - disparity: {}\n")
+    with pytest.raises(PhenoError) as e:
+        load_pipeline(p)
+    assert str(p) in str(e.value) and "--set" not in str(e.value) and "order disparity → width" in str(e.value)
+    p.write_text("stages:\n  - disparty: {}\n  - width: {height_cm: -3}\n  - disparity: {block_size: 4}\n")
+    with pytest.raises(PhenoError) as e:
+        load_pipeline(p)
+    msg = str(e.value)
+    assert "stages[1].width: height_cm" in msg and "stages[2].disparity:" in msg and "(from --set)" not in msg

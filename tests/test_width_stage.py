@@ -5,6 +5,7 @@ import math
 import numpy as np
 import pytest
 
+from phenocli.detections import Detection
 from phenocli.stages.ground import fit_ground
 from phenocli.stages.width import measure_frame
 
@@ -85,6 +86,17 @@ def test_box_only_detection_is_located_but_not_measured():
     assert row["status"] == "no_mask"
     assert row["depth_m"] == pytest.approx(0.99, abs=0.01)
     assert row["x_m"] == pytest.approx(0.0, abs=0.003)
+
+
+def test_a_box_wholly_outside_the_image_says_so(recwarn):
+    disp, mask, det = scene()
+    h, w = disp.shape
+    outside = Detection(7, w + 20, 10, w + 50, 110, 0.9)        # right of the frame
+    above = Detection(8, 10, -120, 40, -20, 0.9)                # above it
+    rows, _ = measure_frame([det, outside, above], disp, CAM, {})
+    assert [r["status"] for r in rows] == ["no_mask", "outside_image", "outside_image"]
+    assert math.isnan(rows[1]["depth_m"]) and rows[1]["x1"] == w + 20
+    assert not [w_ for w_ in recwarn if issubclass(w_.category, RuntimeWarning)]   # no numpy noise
 
 
 def test_axes_a_few_rows_apart_over_the_same_columns_coincide():

@@ -42,6 +42,7 @@ STATUSES = {
     "ok": "width measured at the set height",
     "no_ground": "no ground plane found: width measured over the whole visible mask, height unknown",
     "no_mask": "the detection has a box but no mask",
+    "outside_image": "the box lies wholly outside the image (boxes made for frames of another size?)",
     "no_disparity": "too little valid disparity inside the mask (often: a stalk at the left edge, unseen by the right camera)",
     "outside_stereo": "the stalk lies in the left image's first f·B/Z columns, which the right camera does not see",
     "occluded_at_height": "every width axis at the set height is a partial view: it ends against something nearer, "
@@ -296,6 +297,9 @@ def measure_stalk(det: Detection, mask: np.ndarray | None, disparity: np.ndarray
     h, w = disparity.shape
     row = {c: math.nan for c in COLUMNS}
     row.update(det_id=det.det_id, score=det.score, x1=det.x1, y1=det.y1, x2=det.x2, y2=det.y2, n_axes=0)
+    if not (det.x1 < w and det.x2 > 0 and det.y1 < h and det.y2 > 0):
+        row["status"] = "outside_image"
+        return row
     has_mask = mask is not None and bool(mask.any())
     full_region = mask if has_mask else _box_core(det, (h, w))
     # everything below but the occlusion test reads only the stalk's pixels: work in their bounding
