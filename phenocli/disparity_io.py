@@ -8,11 +8,13 @@ Formats:
 * ``.pfm``  - 1-channel ("Pf"), either endianness (sign of the scale line), rows stored
   bottom-up as the PFM spec says; +-inf (Middlebury's "unknown") becomes NaN;
 * ``.tif`` / ``.tiff`` - single-channel float32/float64, read with OpenCV;
-* depth PNG - uint16 millimetres, 0 = invalid, converted with d = fx * B / Z.
+* depth PNG - uint16, millimetres unless told otherwise (``unit_mm``: 0.1 for a RealSense D405,
+  0.2 for TUM RGB-D's 1/5000 m), 0 = invalid, converted with d = fx * B / Z.
 """
 
 from __future__ import annotations
 
+import math
 import re
 from pathlib import Path
 
@@ -118,30 +120,99 @@ def read_disparity(path: str | Path) -> np.ndarray:
     return _as_disparity(arr, path)
 
 
-def read_depth_png(path: str | Path, fx: float, baseline_m: float) -> np.ndarray:
-    """Disparity (float32 px, NaN where invalid) from a uint16 depth PNG in millimetres.
-
-    d = fx * baseline / Z with fx in pixels, baseline in metres and Z = value / 1000 m;
-    a stored 0 means no depth and becomes NaN.  Raises PhenoError naming the file if it
-    is missing, unreadable, not 16-bit or not single-channel; ValueError for fx or
-    baseline <= 0.
-    """
-    if not (fx > 0 and baseline_m > 0):
-        raise ValueError(f"fx and baseline must be positive, got fx={fx}, baseline_m={baseline_m}")
+def read_depth_raw(path: str | Path) -> np.ndarray:
+    """The stored values of a depth PNG (uint16 H×W, 0 = no depth). PhenoError naming the file if
+    it is missing, unreadable, not 16-bit or not single-channel."""
     path = Path(path)
     _check_exists(path)
     depth = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
     if depth is None:
         raise PhenoError(path, "cannot read as an image (corrupt or not a PNG)")
     if depth.dtype != np.uint16:
-        raise PhenoError(path, f"depth PNG must be 16-bit millimetres, got {depth.dtype}")
+        raise PhenoError(path, f"depth PNG must be 16-bit, got {depth.dtype}")
     if depth.ndim != 2:
         raise PhenoError(path, f"depth PNG must be single-channel, got {depth.shape[2]} channels")
-    z_m = depth.astype(np.float32) / np.float32(1000.0)
+    return depth
+
+
+def depth_to_disparity(raw: np.ndarray, fx: float, baseline_m: float, unit_mm: float = 1.0) -> np.ndarray:
+    """Disparity (float32 px, NaN where 0) of stored depth values ``raw`` of ``unit_mm`` millimetres
+    each: d = fx · B / Z, fx in pixels, B in metres, Z = raw · unit_mm / 1000 m."""
+    if not (fx > 0 and baseline_m > 0 and unit_mm > 0):
+        raise ValueError(f"fx, baseline and unit must be positive, got fx={fx}, baseline_m={baseline_m}, "
+                         f"unit_mm={unit_mm}")
+    z_m = raw.astype(np.float32) * np.float32(unit_mm / 1000.0)
     with np.errstate(divide="ignore"):
         disp = np.float32(fx * baseline_m) / z_m
-    disp[depth == 0] = np.nan
+    disp[raw == 0] = np.nan
     return disp
+
+
+def read_depth_png(path: str | Path, fx: float, baseline_m: float, unit_mm: float = 1.0) -> np.ndarray:
+    """Disparity (float32 px, NaN where invalid) from a uint16 depth PNG of ``unit_mm`` mm a unit
+    (:func:`depth_to_disparity`). Raises PhenoError naming the file if it is missing, unreadable,
+    not 16-bit or not single-channel; ValueError for fx, baseline or unit <= 0.
+    """
+    if not (fx > 0 and baseline_m > 0 and unit_mm > 0):
+        raise ValueError(f"fx, baseline and unit must be positive, got fx={fx}, baseline_m={baseline_m}, "
+                         f"unit_mm={unit_mm}")
+    return depth_to_disparity(read_depth_raw(path), fx, baseline_m, unit_mm)
+
+
+# depth units cameras and data sets store, mm: 0.1 (RealSense D405), 0.2 (TUM RGB-D, 1/5000 m), 0.25,
+# 0.5, 1 (most: D435, Kinect, ZED), 10 (cm)
+DEPTH_UNITS_MM = (0.1, 0.2, 0.25, 0.5, 1.0, 10.0)
+
+
+def depth_unit_errors(left_gray: np.ndarray, right_gray: np.ndarray, raw: np.ndarray, fx: float,
+                      baseline_m: float, units_mm=DEPTH_UNITS_MM, samples: int = 20000,
+                      seed: int = 0) -> dict[float, float]:
+    """How well a depth PNG in each of ``units_mm`` explains the stereo pair: {unit: median
+    |left(x) − right(x − d)|} (grey levels) over textured pixels with a depth, d from the depth in
+    that unit; inf for a unit whose disparities send most of them out of the right image.
+
+    Textured: the strongest fifth of the horizontal gradients, where a wrong disparity shows (on a
+    flat patch every disparity matches). A depth PNG in another unit than the one assumed scales
+    every disparity by the ratio, so at its true unit the error drops to the pair's noise.
+    """
+    h, w = raw.shape
+    lg, rg = left_gray.astype(np.float32), right_gray.astype(np.float32)
+    grad = np.abs(cv2.Sobel(lg, cv2.CV_32F, 1, 0, ksize=3))
+    ys, xs = np.nonzero((raw > 0) & (grad > 0))
+    if ys.size < 100:
+        return {u: math.inf for u in units_mm}
+    strong = grad[ys, xs] >= np.quantile(grad[ys, xs], 0.8)
+    ys, xs = ys[strong], xs[strong]
+    if ys.size > samples:
+        pick = np.random.default_rng(seed).choice(ys.size, samples, replace=False)
+        ys, xs = ys[pick], xs[pick]
+    out = {}
+    for u in units_mm:
+        d = fx * baseline_m / (raw[ys, xs].astype(np.float64) * u / 1000.0)
+        xr = xs - d
+        ok = (xr >= 0) & (xr <= w - 1)
+        if ok.mean() < 0.3:
+            out[u] = math.inf
+            continue
+        x0 = np.floor(xr[ok]).astype(np.int64)
+        x1 = np.minimum(x0 + 1, w - 1)
+        t = (xr[ok] - x0).astype(np.float32)
+        rv = rg[ys[ok], x0] * (1 - t) + rg[ys[ok], x1] * t
+        out[u] = float(np.median(np.abs(lg[ys[ok], xs[ok]] - rv)))
+    return out
+
+
+def better_depth_unit(errors: dict[float, float], unit_mm: float, margin: float = 0.5) -> float | None:
+    """The unit that explains the pair clearly better than ``unit_mm`` (its error under ``margin``
+    times that unit's), or None: only a clear winner, since a pair the depth was not made from (a
+    colour camera beside the depth sensor) fits no unit."""
+    own = errors.get(unit_mm)
+    if own is None:
+        own = math.inf
+    best = min(errors, key=errors.get)
+    if best != unit_mm and math.isfinite(errors[best]) and errors[best] < margin * own:
+        return best
+    return None
 
 
 def _check_writable(arr: np.ndarray) -> np.ndarray:

@@ -114,6 +114,7 @@ class Run:
         calib_path = Path(opts.calib) if opts.calib else Path(opts.input) / "calibration"
         self.calib = load_calibration(calib_path)
         self._check_image_size()
+        self._check_depth_unit()
         self.warnings: list[str] = []
         passed_over = unused_calibrations(calib_path, self.calib)
         if passed_over:
@@ -175,6 +176,40 @@ class Run:
     def _warn(self, text: str) -> None:
         self.warnings.append(text)
         tqdm.write(f"warning: {text}")
+
+    def _depth_unit_mm(self) -> float:
+        """Millimetres per stored unit of the input's depth PNGs (the disparity stage's setting)."""
+        params = self.pipeline.params("disparity") or disparity_stage.DEFAULTS
+        return float(params.get("depth_png_unit_mm", 1.0))
+
+    def _check_depth_unit(self) -> None:
+        """Depth PNGs in another unit than the one set are a fatal error, found before any work.
+
+        A depth PNG's unit is not in the file, and a wrong one scales every depth and width by the
+        ratio without a sign (0.1 mm units read as mm put a 0.65 m stalk at 6.5 m and make it ten
+        times as wide). The first frame with a depth PNG is checked against its stereo pair
+        (:func:`phenocli.disparity_io.depth_unit_errors`); a frame that cannot be read is left to fail
+        on its own later.
+        """
+        frame = next((f for f in self.disc.frames if f.depth is not None), None)
+        if frame is None:
+            return
+        try:
+            left, right = load_pair(frame, self.calib)
+            raw = disparity_io.read_depth_raw(frame.depth)
+        except PhenoError:
+            return
+        if raw.shape != left.shape[:2]:
+            return
+        unit = self._depth_unit_mm()
+        units = tuple(sorted(set(disparity_io.DEPTH_UNITS_MM) | {unit}))
+        gray = [cv2.cvtColor(im, cv2.COLOR_BGR2GRAY) for im in (left, right)]
+        errors = disparity_io.depth_unit_errors(*gray, raw, self.calib.fx, self.calib.baseline_m, units)
+        better = disparity_io.better_depth_unit(errors, unit)
+        if better is not None:
+            raise PhenoError(frame.depth, f"its depths fit the stereo pair at {better:g} mm a stored unit, not at the "
+                                          f"{unit:g} mm set: --set disparity.depth_png_unit_mm={better:g} (a RealSense "
+                                          "D405 stores 0.1 mm units)")
 
     def _check_image_size(self, tries: int = 5) -> None:
         """A calibration for another camera is a fatal error, found before any work.
@@ -276,7 +311,8 @@ class Run:
             if frame.disparity is not None:
                 d, src = disparity_io.read_disparity(frame.disparity), frame.disparity
             else:
-                d, src = disparity_io.read_depth_png(frame.depth, self.calib.fx, self.calib.baseline_m), frame.depth
+                d, src = disparity_io.read_depth_png(frame.depth, self.calib.fx, self.calib.baseline_m,
+                                                     self._depth_unit_mm()), frame.depth
             disparity_io.check_shape(d, (h, w), src)
             if self.pipeline.params("disparity") is not None:
                 self._mark_done("disparity", frame)

@@ -112,3 +112,19 @@ def traced_scene(lean_deg=0.0, pitch_deg=0.0, cam_h=0.3, depth_m=0.7, diameter_m
     det = Detection(1, float(xs.min()), float(ys.min()), float(xs.max() + 1), float(ys.max() + 1), 1.0)
     det.rle = encode_rle(mask)
     return disp, mask, det, cam
+
+
+def depth_unit_pair(unit_mm=0.1, seed=0):
+    """A stereo pair that the constructed scene's depth explains exactly, and that depth as a uint16
+    depth PNG of ``unit_mm`` mm a unit: left(x) = right(x − d) for whole-pixel disparities d (the
+    scene's, with a far wall at 20 px where the ground is farther or there is none). Returns (left, right, raw depth), BGR uint8."""
+    import cv2
+
+    disp, _, _ = scene()
+    d = np.rint(np.where(np.isfinite(disp) & (disp >= 20), disp, 20.0)).astype(np.int64)   # 5 m at most: uint16
+    rng = np.random.default_rng(seed)
+    right = cv2.GaussianBlur(rng.integers(0, 256, (H, W), dtype=np.uint8), (0, 0), 1.0)
+    xs = np.arange(W)[None, :] - d
+    left = np.where(xs >= 0, np.take_along_axis(right, np.clip(xs, 0, W - 1), axis=1), 0).astype(np.uint8)
+    raw = np.rint(CAM.fx * CAM.baseline_m / d * 1000.0 / unit_mm).astype(np.uint16)
+    return (cv2.cvtColor(left, cv2.COLOR_GRAY2BGR), cv2.cvtColor(right, cv2.COLOR_GRAY2BGR), raw)

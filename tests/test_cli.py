@@ -677,6 +677,27 @@ def test_provenance_records_absolute_paths_for_a_run_given_relative_ones(folder,
     assert run["config"]["source"] == str((inp.parent / "mine.yaml").resolve())
 
 
+def test_depth_pngs_in_another_unit_are_refused_naming_the_unit_that_fits(tmp_path):
+    from constructed import depth_unit_pair
+    inp = tmp_path / "in"
+    coco = write_input_folder(inp, frames=("f0",), x_offsets=(0.0,))
+    shutil.rmtree(inp / "disparity")
+    left, right, raw = depth_unit_pair(unit_mm=0.1)     # as a RealSense D405 stores depth
+    cv2.imwrite(str(inp / "left" / "f0.png"), left)
+    cv2.imwrite(str(inp / "right" / "f0.png"), right)
+    (inp / "depth").mkdir()
+    cv2.imwrite(str(inp / "depth" / "f0.png"), raw)
+    r = invoke("width", inp, "-d", coco, "-o", tmp_path / "out", "-q")
+    assert r.exit_code == 2 and not (tmp_path / "out").exists()
+    assert r.output.strip() == (f"phenocli: {inp / 'depth' / 'f0.png'}: its depths fit the stereo pair at 0.1 mm a "
+                                "stored unit, not at the 1 mm set: --set disparity.depth_png_unit_mm=0.1 (a "
+                                "RealSense D405 stores 0.1 mm units)")
+    r = invoke("width", inp, "-d", coco, "-o", tmp_path / "out", "-q", "--set", "disparity.depth_png_unit_mm=0.1")
+    assert r.exit_code == 0, r.output
+    row = pd.read_csv(tmp_path / "out" / "stalks.csv").iloc[0]
+    assert row["depth_m"] == pytest.approx(0.99, abs=0.01) and row["width_mm"] == pytest.approx(20.0, abs=1.5)
+
+
 def test_a_run_that_finds_no_ground_says_so(folder):
     inp, coco, out = folder
     r = invoke("width", inp, "-d", coco, "-o", out, "-q", "--set", "width.ground.min_inliers=100000000")

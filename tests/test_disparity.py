@@ -351,3 +351,20 @@ def test_row_offset_auto_is_not_fooled_by_a_repeated_texture():
     assert abs(estimate_row_offset(left, right)) < 0.5
     shifted = cv2.warpAffine(right, np.float32([[1, 0, 0], [0, 1, 2.5]]), (right.shape[1], right.shape[0]))
     assert abs(estimate_row_offset(left, shifted) - 2.5) < 0.3
+
+
+def test_the_depth_unit_that_fits_the_stereo_pair_is_found():
+    from constructed import CAM, depth_unit_pair
+    from phenocli.disparity_io import better_depth_unit, depth_to_disparity, depth_unit_errors
+    left, right, raw = depth_unit_pair(unit_mm=0.1)
+    grey = [im[..., 0] for im in (left, right)]
+    errors = depth_unit_errors(*grey, raw, CAM.fx, CAM.baseline_m)
+    assert errors[0.1] < 1.0 and min(v for u, v in errors.items() if u != 0.1) > 10.0   # grey levels
+    assert better_depth_unit(errors, 1.0) == 0.1 and better_depth_unit(errors, 0.1) is None
+    # read at its unit, the disparities are the ones the pair was made with (whole pixels here)
+    d = depth_to_disparity(raw, CAM.fx, CAM.baseline_m, 0.1)
+    assert np.nanmax(np.abs(d - np.rint(d))) < 0.01
+    # a pair the depth was not made from (uncorrelated images) fits no unit better than another
+    rng = np.random.default_rng(3)
+    noise = [rng.integers(0, 256, raw.shape, dtype=np.uint8) for _ in range(2)]
+    assert better_depth_unit(depth_unit_errors(*noise, raw, CAM.fx, CAM.baseline_m), 1.0) is None

@@ -55,6 +55,9 @@ DEFAULTS: dict = {
     "subpixel_iterations": 3,    # Gauss-Newton steps of the refinement, 1..10
     "row_offset": 0.0,           # right row y + row_offset matches left row y, px; 'auto' = estimate it
                                  #   per pair by phase correlation (for drifting rectification)
+    "depth_png_unit_mm": 1.0,    # depth/NAME.png given with the input (used instead of matching): millimetres per
+                                 #   stored unit (0.1 for a RealSense D405, 0.2 for TUM RGB-D); a unit that does not
+                                 #   fit the stereo pair, where another does, is an error naming the one that fits
 }
 
 MODES = {
@@ -67,7 +70,7 @@ MODES = {
 _INT_KEYS = {"min_disparity", "num_disparities", "block_size", "pre_filter_cap",
              "uniqueness_ratio", "speckle_window", "speckle_range", "disp12_max_diff",
              "subpixel_window", "subpixel_iterations"}
-_REAL_KEYS = {"p1", "p2", "lr_max_diff_px"}
+_REAL_KEYS = {"p1", "p2", "lr_max_diff_px", "depth_png_unit_mm"}
 _BOOL_KEYS = {"lr_check", "subpixel"}
 # Absolute P2 for a colour image must stay well inside int16; results degrade before
 # this (e.g. 9x9 blocks with p2 = 48) but beyond it nothing at all is matched.
@@ -135,6 +138,8 @@ def validate_params(params: dict) -> list[str]:
         bad("block_size", "must be odd and between 1 and 11")
     if "p1" in typed_ok and p["p1"] < 0:
         bad("p1", "must be >= 0")
+    if "depth_png_unit_mm" in typed_ok and not p["depth_png_unit_mm"] > 0:
+        bad("depth_png_unit_mm", "must be > 0")
     if ("p1" in typed_ok or "p2" in typed_ok) and not p["p2"] > p["p1"]:
         problems.append(f"disparity parameter 'p2' ({p['p2']!r}) must be greater than 'p1' ({p['p1']!r})")
     # OpenCV accumulates path costs in int16: past this SGBM silently returns no matches.
