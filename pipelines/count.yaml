@@ -1,5 +1,7 @@
 # phenocli pipeline: stalks per frame, per metre of row and per plot.
-# Stalks are located (depth, position along the row) but their widths are not measured.
+# The width pipeline's stages and settings: the count places each stalk by its views measured in
+# full and at its depth at the set height, so `phenocli count` and `phenocli width` report the same
+# counts (widths come with them; `measure_width: false` skips them, for counts that then differ a little).
 name: count
 description: stereo disparity, learned stalk boxes and masks, stalk positions, counts per frame, per metre and per plot
 stages:
@@ -14,8 +16,12 @@ stages:
       image_size: 0            # shorter image side inside the detector, px; 0 = the weights file's own (560)
   - segment:                # masks for boxes that have none
       weights: ""              # empty = the shipped weights/segmenter.pt (or --segmenter FILE)
-  - width:
-      measure_width: false     # locate only: counting needs depth and position, not width
+  - width:                  # as in pipelines/width.yaml
+      height_cm: 30.48         # measure this far above the ground plane found in the disparity
+      height_tol_cm: 2.5       # band of mask rows used: height_cm ± this
+      method: tangent          # tangent = viewing-ray diameter (corrects off-axis widening); paper = px·Z/f
+      max_axis_angle_deg: 30   # drop ellipse minor axes steeper than this from horizontal
+      min_score: 0.95          # widths of boxes scoring below this are left out (status low_score); still counted
   - count:
       merge_tol_m: 0.03        # views of one stalk in overlapping frames agree this closely along the row
       merge_depth_tol_m: 0.08  # ... and in depth

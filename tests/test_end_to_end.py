@@ -70,14 +70,17 @@ def test_paper_formula_reads_wider_off_axis(tmp_path):
 
 
 @pytest.mark.parametrize("same_frame_merge", [True, False])
-def test_count_without_widths_gives_the_same_row_count(tmp_path, same_frame_merge):
+def test_count_gives_the_width_runs_counts(tmp_path, same_frame_merge):
     extra = ["--set", f"count.same_frame_tol_m={0.005 if same_frame_merge else 0}"]
-    r = CliRunner().invoke(app, ["count", str(EXAMPLE), "--detections", str(EXAMPLE / "truth" / "coco.json"),
-                                 "--out", str(tmp_path / "c"), "-q", *extra])
-    assert r.exit_code == 0, r.output
-    stalks = pd.read_csv(tmp_path / "c" / "stalks.csv")
-    assert set(stalks["status"]) <= {"not_measured", "no_disparity", "outside_stereo"}
-    ce = count_errors(pd.read_csv(tmp_path / "c" / "plots.csv", dtype={"plot_id": str}),
+    dets = ["--detections", str(EXAMPLE / "truth" / "coco.json")]
+    for cmd in ("count", "width"):
+        r = CliRunner().invoke(app, [cmd, str(EXAMPLE), *dets, "--out", str(tmp_path / cmd), "-q", *extra])
+        assert r.exit_code == 0, r.output
+    # one definition of a stalk's depth and place: the same frames, plots and row stalks either way
+    for name in ("stalks", "frames", "plots", "row_stalks"):
+        pd.testing.assert_frame_equal(pd.read_csv(tmp_path / "count" / f"{name}.csv"),
+                                      pd.read_csv(tmp_path / "width" / f"{name}.csv"))
+    ce = count_errors(pd.read_csv(tmp_path / "count" / "plots.csv", dtype={"plot_id": str}),
                       pd.read_csv(EXAMPLE / "truth" / "row.csv"))
     err = abs(ce["stalks"].sum() - ce["true_stalks"].sum())
     if same_frame_merge:
