@@ -97,7 +97,9 @@ def _read_table(path: Path) -> pd.DataFrame:
         if len(r) > len(header) and not any(c.strip() for c in r[len(header):]):
             r = r[:len(header)]                              # trailing commas
         if len(r) != len(header):
-            raise PhenoError(path, f"line {k} has {len(r)} fields but the header has {len(header)}")
+            first = r[0].strip() if r else ""
+            what = f" ({header[0]} {first})" if first and header and header[0] in ("frame", "plot_id") else ""
+            raise PhenoError(path, f"line {k}{what} has {len(r)} fields but the header has {len(header)}")
         cells = [c.strip() for c in r]
         if sep == ";":
             cells = [c.replace(",", ".") for c in cells]     # decimal commas
@@ -293,6 +295,9 @@ def read_plots(path: Path) -> pd.DataFrame:
     missing = [c for c in ("plot_id", "start_m", "end_m") if c not in table.columns]
     if missing:
         raise PhenoError(path, f"missing column(s) {', '.join(missing)}")
+    if table.empty:
+        raise PhenoError(path, "lists no plots (a header only): fill it in, or remove it to report the whole row "
+                               "as one plot")
     ids = table["plot_id"].str.strip()
     if (ids == "").any():
         raise PhenoError(path, f"plot_id is empty on line {table.attrs['lines'][int((ids == '').to_numpy().argmax())]}")

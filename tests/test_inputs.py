@@ -101,7 +101,9 @@ def test_frames_tables_as_spreadsheets_write_them(tmp_path):
 
 
 @pytest.mark.parametrize("name, text, expected", [
-    ("frames.csv", "frame,position_m\nf0,0.0,12.5\n", "line 2 has 3 fields but the header has 2"),
+    ("frames.csv", "frame,position_m\nf0,0.0,12.5\n", r"line 2 \(frame f0\) has 3 fields but the header has 2"),
+    ("plots.csv", "plot_id,start_m,end_m\nP1,0,1,x\n", r"line 2 \(plot_id P1\) has 4 fields"),
+    ("plots.csv", "plot_id,start_m,end_m\n\n", r"lists no plots \(a header only\)"),
     ("frames.csv", "frame,position_m\nf0,inf\n", "not a finite number for frame f0 on line 2"),
     ("frames.csv", "frame,latitude,longitude\nf0,52.1,4.3\n\nf1,52.1,x\n", "longitude is not a finite number for frame f1 on line 4"),
     ("frames.csv", "frame,position_m\nf0,0.0\nf0.png,0.5\n", "frame f0 appears more than once"),
