@@ -307,7 +307,8 @@ def read_plots(path: Path) -> pd.DataFrame:
         table[col] = pd.to_numeric(table[col], errors="coerce")
         bad = ~np.isfinite(table[col].to_numpy(float))
         if bad.any():
-            raise PhenoError(path, f"{col} is not a finite number on line {table.attrs['lines'][int(bad.argmax())]}")
+            k = int(bad.argmax())
+            raise PhenoError(path, f"{col} is not a finite number for plot {ids.iloc[k]} on line {table.attrs['lines'][k]}")
     bad = table[table["end_m"] <= table["start_m"]]
     if len(bad):
         raise PhenoError(path, f"plot {bad['plot_id'].iloc[0]} has end_m <= start_m")

@@ -107,7 +107,7 @@ def test_frames_tables_as_spreadsheets_write_them(tmp_path):
     ("frames.csv", "frame,position_m\nf0,inf\n", "not a finite number for frame f0 on line 2"),
     ("frames.csv", "frame,latitude,longitude\nf0,52.1,4.3\n\nf1,52.1,x\n", "longitude is not a finite number for frame f1 on line 4"),
     ("frames.csv", "frame,position_m\nf0,0.0\nf0.png,0.5\n", "frame f0 appears more than once"),
-    ("plots.csv", "plot_id, start_m, end_m\nP1, -inf, 0.1\n", "start_m is not a finite number on line 2"),
+    ("plots.csv", "plot_id, start_m, end_m\nP1, -inf, 0.1\n", "start_m is not a finite number for plot P1 on line 2"),
     ("plots.csv", "plot_id,start_m,end_m\nP1,0,1\nP1,1,2\n", "plot P1 appears more than once"),
     ("plots.csv", "plot_id,start_m,end_m\n,0,1\n", "plot_id is empty on line 2"),
 ])
