@@ -76,7 +76,9 @@ def _run(pipeline_ref: str, input: Path, out: Path, calib, detections, sets, for
     try:
         from_set = [parse_override(s) for s in (sets or [])]
         for stage, param, value, said in extra or []:
-            clash = [v for st, pa, v in from_set if (st, pa) == (stage, param) and v != value]
+            same = (lambda a, b: Path(str(a)).resolve() == Path(str(b)).resolve()) if param == "weights" else \
+                (lambda a, b: a == b)
+            clash = [v for st, pa, v in from_set if (st, pa) == (stage, param) and not same(v, value)]
             if clash:
                 raise PhenoError(None, f"{said} and --set {stage}.{param}={clash[-1]} set the same thing to two "
                                        "values: give one")
@@ -196,7 +198,7 @@ def count(input: Path = InputArg, out: Path = OutOpt, detections: Optional[Path]
         left: Optional[str] = LeftOpt, right: Optional[str] = RightOpt, start: Optional[float] = StartOpt,
         end: Optional[float] = EndOpt, every: int = EveryOpt, min_travel_m: float = TravelOpt,
         tolerance: float = ToleranceOpt, position: str = PositionOpt, base_frame: Optional[str] = BaseFrameOpt):
-    """Stalks per frame, per metre of row and per plot (pipeline: disparity → detect → segment → width (locate) → count)."""
+    """Stalks per frame, per metre of row and per plot (pipeline: disparity → detect → segment → width → count, as width's)."""
     extra = _model_overrides(detector, segmenter, rotate90)
     if merge_tol_m is not None:
         extra.append(_option_override("--merge-tol-m", "count", "merge_tol_m", merge_tol_m))

@@ -153,9 +153,6 @@ def read_depth_png(path: str | Path, fx: float, baseline_m: float, unit_mm: floa
     (:func:`depth_to_disparity`). Raises PhenoError naming the file if it is missing, unreadable,
     not 16-bit or not single-channel; ValueError for fx, baseline or unit <= 0.
     """
-    if not (fx > 0 and baseline_m > 0 and unit_mm > 0):
-        raise ValueError(f"fx, baseline and unit must be positive, got fx={fx}, baseline_m={baseline_m}, "
-                         f"unit_mm={unit_mm}")
     return depth_to_disparity(read_depth_raw(path), fx, baseline_m, unit_mm)
 
 
@@ -206,9 +203,11 @@ def better_depth_unit(errors: dict[float, float], unit_mm: float, margin: float 
     """The unit that explains the pair clearly better than ``unit_mm`` (its error under ``margin``
     times that unit's), or None: only a clear winner, since a pair the depth was not made from (a
     colour camera beside the depth sensor) fits no unit."""
-    own = errors.get(unit_mm)
-    if own is None:
-        own = math.inf
+    own = errors.get(unit_mm, math.inf)
+    if not math.isfinite(own):
+        # the set unit sends most textured pixels out of the right image: nothing to compare with
+        # (a stereo pair textured on one side only can do that at its true unit)
+        return None
     best = min(errors, key=errors.get)
     if best != unit_mm and math.isfinite(errors[best]) and errors[best] < margin * own:
         return best

@@ -152,7 +152,8 @@ class Run:
             if boxes_only or not p["keep_existing"]:
                 self.models["segmenter"] = segment_stage.load_model(p["weights"], "segmenter", p["threads"])
         self.positions = read_frame_positions(self.disc.frames_csv) if self.disc.frames_csv else {}
-        self.plots = read_plots(self.disc.plots_csv) if self.disc.plots_csv else None
+        # plots are laid on the row by the frames' positions: without any, plots.csv is not read
+        self.plots = read_plots(self.disc.plots_csv) if self.disc.plots_csv and self.positions else None
         if self.disc.frames_csv:
             unplaced = [f.name for f in self.disc.frames if f.name not in self.positions]
             if unplaced:
@@ -160,7 +161,7 @@ class Run:
                            "they are counted per frame but not on the row")
         for note in self.disc.notes:
             self._warn(note)
-        if self.plots is not None and not self.positions:
+        if self.disc.plots_csv and not self.positions:
             self._warn(f"{self.disc.plots_csv}: ignored, because no frame has a position (frames.csv)")
         # the files each stage reads besides the outputs of earlier stages (pipeline.STAGE_INPUTS)
         sha = {kind: info["sha256"] for kind, (_, info) in self.models.items()}
@@ -182,34 +183,39 @@ class Run:
         params = self.pipeline.params("disparity") or disparity_stage.DEFAULTS
         return float(params.get("depth_png_unit_mm", 1.0))
 
-    def _check_depth_unit(self) -> None:
+    def _check_depth_unit(self, tries: int = 5) -> None:
         """Depth PNGs in another unit than the one set are a fatal error, found before any work.
 
         A depth PNG's unit is not in the file, and a wrong one scales every depth and width by the
         ratio without a sign (0.1 mm units read as mm put a 0.65 m stalk at 6.5 m and make it ten
-        times as wide). The first frame with a depth PNG is checked against its stereo pair
-        (:func:`phenocli.disparity_io.depth_unit_errors`); a frame that cannot be read is left to fail
-        on its own later.
+        times as wide). The first frame whose depth PNG the run reads (one without a disparity file,
+        in a pipeline that reads disparity) is checked against its stereo pair
+        (:func:`phenocli.disparity_io.depth_unit_errors`); a frame that cannot be read is passed
+        over for the next, up to ``tries``, and left to fail on its own later.
         """
-        frame = next((f for f in self.disc.frames if f.depth is not None), None)
-        if frame is None:
-            return
-        try:
-            left, right = load_pair(frame, self.calib)
-            raw = disparity_io.read_depth_raw(frame.depth)
-        except PhenoError:
-            return
-        if raw.shape != left.shape[:2]:
+        if self.pipeline.params("disparity") is None and self.pipeline.params("width") is None:
             return
         unit = self._depth_unit_mm()
         units = tuple(sorted(set(disparity_io.DEPTH_UNITS_MM) | {unit}))
-        gray = [cv2.cvtColor(im, cv2.COLOR_BGR2GRAY) for im in (left, right)]
-        errors = disparity_io.depth_unit_errors(*gray, raw, self.calib.fx, self.calib.baseline_m, units)
-        better = disparity_io.better_depth_unit(errors, unit)
-        if better is not None:
-            raise PhenoError(frame.depth, f"its depths fit the stereo pair at {better:g} mm a stored unit, not at the "
-                                          f"{unit:g} mm set: --set disparity.depth_png_unit_mm={better:g} (a RealSense "
-                                          "D405 stores 0.1 mm units)")
+        frames = [f for f in self.disc.frames if f.depth is not None and f.disparity is None][:tries]
+        for frame in frames:
+            try:
+                left, right = load_pair(frame, self.calib)
+                raw = disparity_io.read_depth_raw(frame.depth)
+            except PhenoError:
+                continue
+            if raw.shape != left.shape[:2]:
+                continue
+            gray = [cv2.cvtColor(im, cv2.COLOR_BGR2GRAY) for im in (left, right)]
+            errors = disparity_io.depth_unit_errors(*gray, raw, self.calib.fx, self.calib.baseline_m, units)
+            better = disparity_io.better_depth_unit(errors, unit)
+            if better is not None:
+                how = (f"--set disparity.depth_png_unit_mm={better:g}" if self.pipeline.params("disparity") is not None
+                       else f"add '- disparity: {{depth_png_unit_mm: {better:g}}}' as the pipeline's first stage "
+                            "(frames with a depth PNG are not matched)")
+                raise PhenoError(frame.depth, f"its depths fit the stereo pair at {better:g} mm a stored unit, not at "
+                                              f"the {unit:g} mm set: {how} (a RealSense D405 stores 0.1 mm units)")
+            return
 
     def _check_image_size(self, tries: int = 5) -> None:
         """A calibration for another camera is a fatal error, found before any work.
@@ -572,7 +578,7 @@ class Run:
         if self.pipeline.params("disparity") is not None:
             return "disparity computed"
         if self._disparity_out(f).exists():
-            return "disparity from an earlier run"
+            return "disparity cached by an earlier run (used if made from these images and calibration)"
         return "no disparity: will fail (no disparity/ or depth/ file, and no disparity stage)"
 
     def dry_run_lines(self) -> list[str]:

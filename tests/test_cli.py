@@ -678,7 +678,8 @@ def test_provenance_records_absolute_paths_for_a_run_given_relative_ones(folder,
 
 
 def test_depth_pngs_in_another_unit_are_refused_naming_the_unit_that_fits(tmp_path):
-    from constructed import depth_unit_pair
+    from constructed import CAM, depth_unit_pair
+    from phenocli.disparity_io import depth_to_disparity
     inp = tmp_path / "in"
     coco = write_input_folder(inp, frames=("f0",), x_offsets=(0.0,))
     shutil.rmtree(inp / "disparity")
@@ -692,6 +693,16 @@ def test_depth_pngs_in_another_unit_are_refused_naming_the_unit_that_fits(tmp_pa
     assert r.output.strip() == (f"phenocli: {inp / 'depth' / 'f0.png'}: its depths fit the stereo pair at 0.1 mm a "
                                 "stored unit, not at the 1 mm set: --set disparity.depth_png_unit_mm=0.1 (a "
                                 "RealSense D405 stores 0.1 mm units)")
+    # a pipeline that reads no disparity is not stopped; nor is one whose frame brings a disparity file
+    assert invoke("detect", inp, "-o", tmp_path / "det", "--dry-run").exit_code == 0
+    (inp / "disparity").mkdir()
+    np.save(inp / "disparity" / "f0.npy", depth_to_disparity(raw, CAM.fx, CAM.baseline_m, 0.1))
+    assert invoke("width", inp, "-d", coco, "-o", tmp_path / "o1", "--dry-run").exit_code == 0
+    shutil.rmtree(inp / "disparity")
+    # a pipeline without the disparity stage is told how to give the unit
+    (tmp_path / "nodisp.yaml").write_text("stages:\n  - width: {}\n")
+    r = invoke("run", tmp_path / "nodisp.yaml", inp, "-d", coco, "-o", tmp_path / "o2", "--dry-run")
+    assert r.exit_code == 2 and "add '- disparity: {depth_png_unit_mm: 0.1}' as the pipeline's first stage" in r.output
     r = invoke("width", inp, "-d", coco, "-o", tmp_path / "out", "-q", "--set", "disparity.depth_png_unit_mm=0.1")
     assert r.exit_code == 0, r.output
     row = pd.read_csv(tmp_path / "out" / "stalks.csv").iloc[0]

@@ -361,6 +361,8 @@ def test_the_depth_unit_that_fits_the_stereo_pair_is_found():
     errors = depth_unit_errors(*grey, raw, CAM.fx, CAM.baseline_m)
     assert errors[0.1] < 1.0 and min(v for u, v in errors.items() if u != 0.1) > 10.0   # grey levels
     assert better_depth_unit(errors, 1.0) == 0.1 and better_depth_unit(errors, 0.1) is None
+    # a unit whose disparities leave the image cannot be judged: no other unit is named instead of it
+    assert better_depth_unit({1.0: math.inf, 10.0: 15.0, 0.1: math.inf}, 1.0) is None
     # read at its unit, the disparities are the ones the pair was made with (whole pixels here)
     d = depth_to_disparity(raw, CAM.fx, CAM.baseline_m, 0.1)
     assert np.nanmax(np.abs(d - np.rint(d))) < 0.01

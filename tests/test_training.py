@@ -173,6 +173,14 @@ def _labelme(folder, name, labels):
                    for k, lab in enumerate(labels)]}))
 
 
+def test_one_class_is_needed_across_data_folders_too(tmp_path):
+    _labelme(tmp_path / "a", "x", ["stalk"])
+    _labelme(tmp_path / "b", "y", ["leaf"])
+    with pytest.raises(PhenoError, match=r"2 classes \('stalk' \(1\), 'leaf' \(1\)\)"):
+        D.find_records([tmp_path / "a", tmp_path / "b"])
+    assert len(D.find_records([tmp_path / "a", tmp_path / "b"], label="*").records) == 2   # both, on purpose
+
+
 def test_labelme_label_not_matched_is_noted(tmp_path):
     _labelme(tmp_path / "lm", "a", ["sorghum_stalk", "sorghum_stalk"])
     _labelme(tmp_path / "lm", "b", ["Sorghum_stalk", "Sorghum_stalk", "Sorghum_stalk"])   # another spelling
@@ -574,6 +582,11 @@ def test_resume_refuses_other_data_and_names_only_what_the_call_changed(tmp_path
     msgs.clear()
     T.train_segmenter(data, tmp_path / "b.pt", resume=tmp_path / "a.pt.ckpt", **kw)
     assert any("its run has done 3 of 3 epoch(s), so nothing is trained" in m for m in msgs)
+    # the same folders given in another order are the same images: resumed, with a note
+    T.train_segmenter([data, other], tmp_path / "c.pt", epochs=1, batch_size=1, **kw)
+    msgs.clear()
+    T.train_segmenter([other, data], tmp_path / "c.pt", epochs=2, resume=tmp_path / "c.pt.ckpt", **kw)
+    assert any("another order than the checkpoint's" in m for m in msgs) and any("at epoch 2 of 2" in m for m in msgs)
 
 
 def test_segmenter_on_boxes_only_fails_without_a_misleading_note(tmp_path, stand_ins):

@@ -400,6 +400,7 @@ class DataSet:
     records: list[Record]
     sources: list[dict]          # [{"path", "format", "images", "objects"}]: one per annotation source
     notes: list[str]             # things skipped, for the user
+    classes: Counter = field(default_factory=Counter)   # class name -> objects (COCO categories, LabelMe labels)
 
     def summary(self) -> str:
         parts = [f"{s['path']} ({s['format']}, {s['images']} images"
@@ -756,7 +757,10 @@ def find_records(data: str | Path | list, *, label: str | None = None, colour=No
                 for r in p.records:
                     r.name = f"{prefix}/{r.name}"
         ds = DataSet(parts[0].root, [r for p in parts for r in p.records],
-                     [s for p in parts for s in p.sources], [n for p in parts for n in p.notes])
+                     [s for p in parts for s in p.sources], [n for p in parts for n in p.notes],
+                     sum((p.classes for p in parts), Counter()))
+        if label is None:   # one class across all the folders too, not only within each
+            _check_one_class(ds.classes, ", ".join(str(p.root) for p in parts))
         _check_unique(ds.records)
         return ds
     root = Path(data)
@@ -800,13 +804,8 @@ def find_records(data: str | Path | list, *, label: str | None = None, colour=No
                                       "its colour (--colour R,G,B)")
     if label is not None and not any(r.shapes for r in records if r.fmt != "masks"):
         raise PhenoError(found[0][0], f"no object is labelled '{label}'")
-    if label is None and len(tally.classes) > 1:
-        # every object trains as the one class: leaves or panicles labelled beside the stalks would
-        # become stalks
-        named = ", ".join(f"'{n}' ({c})" for n, c in tally.classes.most_common(6))
-        more = f" and {len(tally.classes) - 6} more" if len(tally.classes) > 6 else ""
-        raise PhenoError(root, f"labels objects of {len(tally.classes)} classes ({named}{more}), which would all "
-                               "train as one: give --label NAME, or a pattern such as 'stalk*' for several names")
+    if label is None:
+        _check_one_class(tally.classes, root)
     if tally.bare_labelme:
         if label is None:
             notes.append(f"{root}: {tally.bare_labelme} of its {tally.labelme_files} LabelMe file(s) have no "
@@ -820,7 +819,17 @@ def find_records(data: str | Path | list, *, label: str | None = None, colour=No
     _check_unique(records)
     sources = [{"path": str(p), "format": f, "images": len(recs),
                 "objects": None if f == "mask PNGs" else sum(len(r.shapes) for r in recs)} for p, f, recs in found]
-    return DataSet(root, records, sources, notes)
+    return DataSet(root, records, sources, notes, tally.classes)
+
+
+def _check_one_class(classes: Counter, where) -> None:
+    """PhenoError when the labels name more than one class: every object trains as the one class,
+    so leaves or panicles labelled beside the stalks would become stalks."""
+    if len(classes) > 1:
+        named = ", ".join(f"'{n}' ({c})" for n, c in classes.most_common(6))
+        more = f" and {len(classes) - 6} more" if len(classes) > 6 else ""
+        raise PhenoError(where, f"labels objects of {len(classes)} classes ({named}{more}), which would all "
+                                "train as one: give --label NAME, or a pattern such as 'stalk*' for several names")
 
 
 def _distinct_prefixes(roots: list[Path]) -> list[str]:

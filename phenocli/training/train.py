@@ -364,13 +364,17 @@ def _train(kind: str, data, out, *, epochs, batch_size, lr, device, resume, val_
         history = list(ckpt["history"])
         resumed = list(ckpt.get("resumed", [])) + [{"from": str(resume), "at_epoch": start + 1,
                                                    "command": list(sys.argv)}]
-        other = ckpt.get("val_names") != [r.name for r in val_recs] or \
-            ckpt.get("train_names", [r.name for r in train_recs]) != [r.name for r in train_recs]
+        names = [r.name for r in val_recs], [r.name for r in train_recs]
+        was = ckpt.get("val_names") or [], ckpt.get("train_names", names[1])
+        other = set(was[0]) != set(names[0]) or set(was[1]) != set(names[1])
+        if not other and tuple(was) != names:
+            log("note: the images come in another order than the checkpoint's (--data given in another order?): "
+                "the batches differ from an unbroken run's")
         if other:
             # weights trained on one set and labelled as trained on another would mislead: a new run
             # on other data starts from these weights with --init instead
-            was = f" ({', '.join(ckpt['data'])})" if ckpt.get("data") else ""
-            raise PhenoError(resume, f"holds a run on other images{was} than --data gives: resume it with its own "
+            on = f" ({', '.join(ckpt['data'])})" if ckpt.get("data") else ""
+            raise PhenoError(resume, f"holds a run on other images{on} than --data gives: resume it with its own "
                                      f"data, or start a new run from its weights with --init {out}")
         if start >= epochs:   # a finished run: its model (the last epoch's, or the best) is written as it is
             log(f"{resume}: its run has done {start} of {epochs} epoch(s), so nothing is trained (--epochs N, more "
