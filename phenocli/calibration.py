@@ -45,6 +45,7 @@ from phenocli.errors import PhenoError
 FORM_ROS = "ros_camera_info"
 FORM_OPENCV = "opencv_stereo"
 FORM_RECTIFIED = "rectified"
+FORM_NONE = "none"   # no calibration: a run that reads no depth (detect, segment) on images as they are
 
 # Names looked for in a directory, in this order (the first match wins).
 _ROS_SUFFIXES = (".yaml", ".yml")
@@ -197,14 +198,25 @@ class StereoCalibration:
             "to the file if it is right",
         )
 
-    def rectify(self, left: np.ndarray, right: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def rectify(self, left: np.ndarray, right: np.ndarray | None) -> tuple[np.ndarray, np.ndarray | None]:
         """Return the rectified (left, right) images, same size and dtype as the inputs.
 
-        For an already rectified calibration the inputs themselves are returned. Otherwise both
-        views are remapped (bilinear; pixels from outside the raw image are 0) with maps built
-        once per image size. Raises PhenoError(None, ...) if the two images differ in size or
-        their size differs from ``image_size``.
+        For an already rectified calibration (or :func:`no_calibration`) the inputs themselves are
+        returned. Otherwise both views are remapped (bilinear; pixels from outside the raw image
+        are 0) with maps built once per image size. ``right`` None (a left image alone, for a run
+        that reads no depth): the left one only. Raises PhenoError(None, ...) if the two images
+        differ in size or their size differs from ``image_size``.
         """
+        if self.form == FORM_NONE:
+            return left, right
+        if right is None:
+            if not isinstance(left, np.ndarray) or left.ndim not in (2, 3):
+                raise ValueError("left image must be a 2-D or 3-D numpy array")
+            self.fix_image_size((left.shape[1], left.shape[0]))
+            if not self.needs_rectification:
+                return left, None
+            l1, l2 = self._maps((left.shape[1], left.shape[0]))[0]
+            return cv2.remap(left, l1, l2, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT), None
         for name, image in (("left", left), ("right", right)):
             if not isinstance(image, np.ndarray) or image.ndim not in (2, 3):
                 raise ValueError(f"{name} image must be a 2-D or 3-D numpy array")
@@ -288,6 +300,14 @@ class StereoCalibration:
 # --------------------------------------------------------------------------------------------
 # Loading
 # --------------------------------------------------------------------------------------------
+
+
+def no_calibration() -> StereoCalibration:
+    """The stand-in for a run that reads no depth (``phenocli detect``, ``segment``) on a folder
+    without a calibration: images are used as they are (boxes in their own pixels, unrectified),
+    every metric value is NaN, and provenance records the form ``none``."""
+    nan = math.nan
+    return StereoCalibration(nan, nan, nan, nan, nan, None, False, FORM_NONE)
 
 
 def load_calibration(path: Path | str) -> StereoCalibration:

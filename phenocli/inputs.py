@@ -28,11 +28,12 @@ DISPARITY_EXTS = (".npy", ".pfm", ".tif", ".tiff")
 
 @dataclass(frozen=True)
 class Frame:
-    """One stereo pair. ``disparity`` / ``depth`` are precomputed inputs, when the folder has them."""
+    """One stereo pair (or, for a run that reads no depth, a left image alone: ``right`` None).
+    ``disparity`` / ``depth`` are precomputed inputs, when the folder has them."""
 
     name: str
     left: Path
-    right: Path
+    right: Path | None
     disparity: Path | None = None
     depth: Path | None = None
 
@@ -165,8 +166,13 @@ def _unused_files(folder: Path, exts, names: set[str], what: str, notes: list[st
                      f"file is named after the frame: NAME{orphans[0].suffix} for left/NAME.png or NAME_left.png)")
 
 
-def discover(root: Path) -> Discovery:
-    """Return the frames in ``root``; raise PhenoError if ``root`` is not a folder or holds no pair at all."""
+def discover(root: Path, left_only: bool = False) -> Discovery:
+    """Return the frames in ``root``; raise PhenoError if ``root`` is not a folder or holds no pair at all.
+
+    ``left_only`` (a run that reads no depth: detect, segment): a left image needs no right twin
+    (its frame's ``right`` is None), and a folder with neither ``left/`` nor ``NAME_left`` images
+    takes the images directly in it as the frames' left images.
+    """
     root = Path(root)
     if not root.exists():
         raise PhenoError(root, "input folder does not exist")
@@ -182,6 +188,8 @@ def discover(root: Path) -> Discovery:
     for name, lp in lefts.items():
         if name in rights:
             pairs[name] = (lp, rights[name])
+        elif left_only:
+            pairs[name] = (lp, None)
         else:
             disc.skipped.append(Skipped(lp, "no right image right/" + name + ".*", name))
     for name, rp in rights.items():
@@ -198,7 +206,9 @@ def discover(root: Path) -> Discovery:
             twin = by_lower.get(low[:-5] + "_right")
             if twin is None and low[:-5] + "_right" in unsure:
                 continue                  # its right image is ambiguous, and said so
-            if twin is None:
+            if twin is None and left_only and name not in pairs:
+                pairs[name] = (p, None)
+            elif twin is None:
                 disc.skipped.append(Skipped(p, f"no right image {name}_right.*", name))
             elif name in pairs:
                 disc.skipped.append(Skipped(p, f"frame {name} is also in left/ and right/", name))
@@ -206,6 +216,12 @@ def discover(root: Path) -> Discovery:
                 pairs[name] = (p, twin)
         elif low.endswith("_right") and (low[:-6] + "_left") not in by_lower and (low[:-6] + "_left") not in unsure:
             disc.skipped.append(Skipped(p, f"no left image {stem[:-6]}_left.*", stem[:-6]))
+
+    if left_only and not pairs and not lefts and not rights:
+        # a plain folder of images: each is a frame (names ending _right have no left to go with)
+        for stem, p in side.items():
+            if not stem.lower().endswith(("_left", "_right")) and stem.lower() not in unsure:
+                pairs[stem] = (p, None)
 
     # listed once (a lookup per frame made discovery quadratic: minutes for 10 000 frames)
     disp_dir, depth_dir = _folder(root, "disparity"), _folder(root, "depth")

@@ -20,7 +20,7 @@ from tqdm import tqdm
 
 from . import disparity_io
 from .atomic import Throttled, atomic_write_bytes, check_out_folder
-from .calibration import StereoCalibration, load_calibration, unused_calibrations
+from .calibration import FORM_NONE, StereoCalibration, load_calibration, no_calibration, unused_calibrations
 from .detections import Detection, load_detections, read_frame_detections, write_coco, write_frame_detections
 from .errors import FrameError, PhenoError
 from .imagefiles import bit_depth, read_raw, to_bgr8
@@ -78,7 +78,13 @@ def image_size(calib: StereoCalibration, frames: list[Frame]) -> tuple[int, int]
 
 
 def load_pair(frame: Frame, calib: StereoCalibration) -> tuple[np.ndarray, np.ndarray]:
-    """The frame's rectified left and right images (BGR uint8)."""
+    """The frame's rectified left and right images (BGR uint8); right None for a left image alone."""
+    if frame.right is None:
+        left = to_bgr8(raw := read_raw(frame.left), bit_depth(raw) if raw.dtype == np.uint16 else 8)
+        if calib.image_size is not None and tuple(calib.image_size) != (left.shape[1], left.shape[0]):
+            raise FrameError(frame.left, f"is {left.shape[1]}×{left.shape[0]} but the calibration (or, when it names "
+                                         f"no size, the first frame) is {calib.image_size[0]}×{calib.image_size[1]}")
+        return calib.rectify(left, None)
     raw_l, raw_r = read_raw(frame.left), read_raw(frame.right)
     if raw_l.dtype == raw_r.dtype == np.uint16:
         # one gain for both views of a 16-bit pair: stereo matching compares their intensities
@@ -110,12 +116,19 @@ class Run:
         if self.out.resolve() == Path(opts.input).resolve():
             raise PhenoError(self.out, "--out is the input folder: the reports would overwrite its frames.csv, "
                                        "plots.csv and disparity/; give another folder")
-        self.disc: Discovery = discover(Path(opts.input))
+        # a run that reads no depth (detect, segment) takes left images alone, and no calibration
+        reads_depth = pipeline.params("disparity") is not None or pipeline.params("width") is not None
+        self.disc: Discovery = discover(Path(opts.input), left_only=not reads_depth)
         calib_path = Path(opts.calib) if opts.calib else Path(opts.input) / "calibration"
-        self.calib = load_calibration(calib_path)
+        self.warnings: list[str] = []
+        if not reads_depth and not opts.calib and not calib_path.exists():
+            self.calib = no_calibration()
+            self._warn(f"{Path(opts.input)}: no calibration/: boxes are in the images' own pixels, unrectified (a "
+                       "width or count run rectifies the frames first: detect those with their calibration)")
+        else:
+            self.calib = load_calibration(calib_path)
         self._check_image_size()
         self._check_depth_unit()
-        self.warnings: list[str] = []
         passed_over = unused_calibrations(calib_path, self.calib)
         if passed_over:
             self._warn(f"{calib_path}: using {' + '.join(p.name for p in self.calib.files)}; "
@@ -224,6 +237,8 @@ class Run:
         shot) is recorded and skipped later like any bad frame; only when none of them fits the
         calibration is it for another camera.
         """
+        if self.calib.form == FORM_NONE:   # no calibration: frames of any size, as they are
+            return
         if self.calib.image_size is None:
             # a calibration that names no size takes the frames': the most common of the first few,
             # not simply the first (a preview or test shot that sorts first would fail every real frame)
@@ -582,8 +597,9 @@ class Run:
         return "no disparity: will fail (no disparity/ or depth/ file, and no disparity stage)"
 
     def dry_run_lines(self) -> list[str]:
-        lines = [f"input {self.disc.root}: {len(self.disc.frames)} frame(s), calibration {self.calib.form} "
-                 f"({', '.join(map(str, self.calib.files))})"]
+        cal = ("no calibration (images as they are)" if self.calib.form == FORM_NONE else
+               f"calibration {self.calib.form} ({', '.join(map(str, self.calib.files))})")
+        lines = [f"input {self.disc.root}: {len(self.disc.frames)} frame(s), {cal}"]
         self.state = self._load_state()
         per_frame = [n for n, _ in self.pipeline.stages if n in PER_FRAME]
         for f in self.disc.frames:

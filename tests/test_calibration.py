@@ -340,6 +340,20 @@ def test_rectify_moves_dots_to_their_rectified_place(name, tmp_path, rig):
     again, _ = calib.rectify(colour, colour)
     assert again.shape == (H, W, 3)
     np.testing.assert_allclose(again[..., 1], rect_left, atol=1e-6)
+    # a left image alone (a run that reads no depth) is rectified as it is in a pair
+    alone, none = calib.rectify(render_dots(raw_left), None)
+    assert none is None
+    np.testing.assert_array_equal(alone, rect_left)
+
+
+def test_no_calibration_leaves_images_as_they_are():
+    from phenocli.calibration import FORM_NONE, no_calibration
+    calib = no_calibration()
+    img = np.zeros((37, 53, 3), np.uint8)
+    out, right = calib.rectify(img, None)
+    assert out is img and right is None and calib.image_size is None   # any size, frame after frame
+    d = calib.to_dict()
+    assert d["form"] == FORM_NONE and d["fx"] is None and d["baseline_m"] is None and d["files"] == []
 
 
 def test_already_rectified_pair_is_returned_as_is(tmp_path, rig):

@@ -163,3 +163,25 @@ def test_an_ambiguous_side_by_side_twin_is_said_once(tmp_path):
     d = discover(tmp_path)
     assert [f.name for f in d.frames] == ["c"]
     assert [(s.path.name, "which one is meant" in s.reason) for s in d.skipped] == [("b_left.jpg", True)]
+
+
+def test_left_images_alone_are_frames_for_a_run_that_reads_no_depth(tmp_path):
+    from phenocli.errors import PhenoError
+    from phenocli.inputs import discover
+    touch(tmp_path / "a" / "left" / "f0.png")
+    touch(tmp_path / "a" / "left" / "f1.png")
+    touch(tmp_path / "a" / "right" / "f1.png")
+    d = discover(tmp_path / "a", left_only=True)
+    assert [(f.name, f.right is None) for f in d.frames] == [("f0", True), ("f1", False)] and not d.skipped
+    d = discover(tmp_path / "a")                              # a stereo run: f0 has no pair
+    assert [f.name for f in d.frames] == ["f1"] and [s.name for s in d.skipped] == ["f0"]
+    # side by side: a _left image without its _right
+    touch(tmp_path / "b" / "p_left.png")
+    assert [f.name for f in discover(tmp_path / "b", left_only=True).frames] == ["p"]
+    # a plain folder of images: each is a frame; a stereo run finds no pair there
+    touch(tmp_path / "c" / "IMG_1.jpg")
+    touch(tmp_path / "c" / "IMG_2.JPG")
+    touch(tmp_path / "c" / "notes.txt")
+    assert [f.name for f in discover(tmp_path / "c", left_only=True).frames] == ["IMG_1", "IMG_2"]
+    with pytest.raises(PhenoError, match="no stereo pairs found"):
+        discover(tmp_path / "c")

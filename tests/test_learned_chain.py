@@ -51,3 +51,28 @@ def test_missing_or_wrong_weights_are_one_line_errors(tmp_path):
     assert r.exit_code == 2 and "no.pt" in r.output and "does not exist" in r.output
     r = CliRunner().invoke(app, ["width", str(EXAMPLE), "--out", str(tmp_path / "o"), "--detector", str(seg)])
     assert r.exit_code == 2 and "segmenter.pt" in r.output
+
+
+def test_detect_runs_on_left_images_alone_without_a_calibration(tmp_path):
+    """`phenocli detect` on a plain folder of photos: the boxes the example's (already rectified)
+    stereo frames get, found on their left images alone with no calibration."""
+    pair = tmp_path / "pair"
+    (pair / "left").mkdir(parents=True)
+    (pair / "right").mkdir()
+    shutil.copy(EXAMPLE / "left" / "frame_0003.jpg", pair / "left")
+    shutil.copy(EXAMPLE / "right" / "frame_0003.jpg", pair / "right")
+    shutil.copytree(EXAMPLE / "calibration", pair / "calibration")
+    photos = tmp_path / "photos"
+    photos.mkdir()
+    shutil.copy(EXAMPLE / "left" / "frame_0003.jpg", photos)
+    for folder, out in ((pair, tmp_path / "d_pair"), (photos, tmp_path / "d_photos")):
+        r = CliRunner().invoke(app, ["detect", str(folder), "--out", str(out), "-q"])
+        assert r.exit_code == 0, r.output
+    a = json.loads((tmp_path / "d_pair" / "detections.json").read_text())["annotations"]
+    b = json.loads((tmp_path / "d_photos" / "detections.json").read_text())["annotations"]
+    assert len(a) >= 5 and [x["bbox"] for x in a] == [x["bbox"] for x in b]
+    run = json.loads((tmp_path / "d_photos" / "run.json").read_text())
+    assert run["calibration"]["form"] == "none" and any("unrectified" in w for w in run["result"]["warnings"])
+    # a run that reads depth still needs the pair and its calibration
+    r = CliRunner().invoke(app, ["width", str(photos), "--out", str(tmp_path / "w")])
+    assert r.exit_code == 2 and "no stereo pairs found" in r.output
