@@ -178,10 +178,13 @@ class Run:
             self._warn(f"{self.disc.plots_csv}: ignored, because no frame has a position (frames.csv)")
         # the files each stage reads besides the outputs of earlier stages (pipeline.STAGE_INPUTS)
         sha = {kind: info["sha256"] for kind, (_, info) in self.models.items()}
+        # the networks see the rectified left image: another rectification is another image (images
+        # used as they are, by a rectified calibration or by none, are the same image either way)
+        seen = self.calib.sha256 if self.calib.needs_rectification else "as-is"
         self.keys = pipeline.stage_keys({
             "disparity": self.calib.sha256,
-            "detect": sha.get("detector", "") + self.det_sha,
-            "segment": sha.get("segmenter", "") + self.det_sha,
+            "detect": seen + sha.get("detector", "") + self.det_sha,
+            "segment": seen + sha.get("segmenter", "") + self.det_sha,
             "width": self.calib.sha256 + self.det_sha,
             "count": self.calib.sha256,
         })

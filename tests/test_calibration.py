@@ -687,3 +687,27 @@ def test_a_file_without_a_size_refuses_frames_of_another_resolution(tmp_path, ri
     full = np.zeros((H, W), np.uint8)
     calib.rectify(full, full)
     assert calib.image_size == (W, H)
+
+
+def test_boxes_made_without_a_rectifying_calibration_are_stale_once_one_is_given(tmp_path, rig):
+    """The networks see the rectified left image: boxes of the images as they are (no calibration,
+    or an already rectified one) are not the boxes of a rectifying calibration's images."""
+    import cv2
+
+    from phenocli.pipeline import load_pipeline
+    from phenocli.runner import Run, RunOptions
+    folder = tmp_path / "photos"
+    (folder / "left").mkdir(parents=True)
+    cv2.imwrite(str(folder / "left" / "a.png"), np.zeros((H, W, 3), np.uint8))
+    pipe = load_pipeline("detect")
+
+    def key():
+        return Run(pipe, RunOptions(input=folder, out=tmp_path / "out", dry_run=True)).keys["detect"]
+
+    bare = key()
+    write_ros_pair(folder / "calibration", rig)               # distorted, rotated: a real rectification
+    assert key() != bare
+    for name in ("left.yaml", "right.yaml"):
+        (folder / "calibration" / name).unlink()
+    write_rectified(folder / "calibration" / "calib.yaml", rig)   # images used as they are: the same boxes
+    assert key() == bare
