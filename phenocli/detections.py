@@ -250,6 +250,19 @@ def _load_csv(path: Path, known: set[str]) -> dict[str, list[Detection]]:
     return out
 
 
+def boxes_found_on(path: Path) -> str | None:
+    """What images a phenocli detections file's boxes were found on (``info.images`` that
+    ``phenocli detect`` writes: 'as-is', or the sha256 of the rectifying calibration); None for
+    another tool's file or a CSV."""
+    if Path(path).suffix.lower() != ".json":
+        return None
+    try:
+        info = json.loads(Path(path).read_text(encoding="utf-8")).get("info")
+    except (OSError, ValueError, AttributeError):
+        return None
+    return info.get("images") if isinstance(info, dict) and isinstance(info.get("images"), str) else None
+
+
 def load_detections(path: Path, frame_names: set[str]) -> dict[str, list[Detection]]:
     """Return {frame name: detections}. Raises PhenoError for a bad file or one naming unknown images."""
     path = Path(path)
@@ -296,8 +309,10 @@ def read_frame_detections(path: Path) -> list[Detection]:
     return out
 
 
-def write_coco(path: Path, frames: list[tuple[str, str, int, int]], dets_by_frame: dict[str, list[Detection]]) -> None:
-    """A COCO detections file: ``frames`` are (name, file_name, width, height); masks as RLE."""
+def write_coco(path: Path, frames: list[tuple[str, str, int, int]], dets_by_frame: dict[str, list[Detection]],
+               info: dict | None = None) -> None:
+    """A COCO detections file: ``frames`` are (name, file_name, width, height); masks as RLE;
+    ``info`` (COCO's own top-level key) says what the boxes were found on."""
     from .atomic import atomic_write_bytes
     images, anns = [], []
     for image_id, (name, file_name, w, h) in enumerate(frames, start=1):
@@ -305,4 +320,6 @@ def write_coco(path: Path, frames: list[tuple[str, str, int, int]], dets_by_fram
         for d in dets_by_frame.get(name, []):
             anns.append(to_annotation(d, image_id, len(anns) + 1))
     coco = {"images": images, "annotations": anns, "categories": [{"id": 1, "name": "stalk"}]}
+    if info:
+        coco["info"] = info
     atomic_write_bytes(path, json.dumps(coco, separators=(",", ":")).encode())

@@ -204,11 +204,15 @@ def better_depth_unit(errors: dict[float, float], unit_mm: float, margin: float 
     times that unit's), or None: only a clear winner, since a pair the depth was not made from (a
     colour camera beside the depth sensor) fits no unit."""
     own = errors.get(unit_mm, math.inf)
-    if not math.isfinite(own):
-        # the set unit sends most textured pixels out of the right image: nothing to compare with
-        # (a stereo pair textured on one side only can do that at its true unit)
-        return None
     best = min(errors, key=errors.get)
+    if not math.isfinite(own):
+        # the set unit sends most textured pixels out of the right image (a unit set ten times too
+        # small does): name another only when it clearly beats the other units that can be judged,
+        # since a pair textured on one side only can do that at its true unit
+        others = sorted(v for u, v in errors.items() if u not in (unit_mm, best) and math.isfinite(v))
+        if len(others) >= 2 and math.isfinite(errors[best]) and errors[best] < margin * float(np.median(others)):
+            return best
+        return None
     if best != unit_mm and math.isfinite(errors[best]) and errors[best] < margin * own:
         return best
     return None

@@ -193,7 +193,7 @@ def discover(root: Path, left_only: bool = False) -> Discovery:
         else:
             disc.skipped.append(Skipped(lp, "no right image right/" + name + ".*", name))
     for name, rp in rights.items():
-        if name not in lefts:
+        if name not in lefts and not left_only:
             disc.skipped.append(Skipped(rp, "no left image left/" + name + ".*", name))
 
     side = _images_in(root, disc.skipped)
@@ -206,21 +206,29 @@ def discover(root: Path, left_only: bool = False) -> Discovery:
             twin = by_lower.get(low[:-5] + "_right")
             if twin is None and low[:-5] + "_right" in unsure:
                 continue                  # its right image is ambiguous, and said so
-            if twin is None and left_only and name not in pairs:
-                pairs[name] = (p, None)
-            elif twin is None:
-                disc.skipped.append(Skipped(p, f"no right image {name}_right.*", name))
-            elif name in pairs:
-                disc.skipped.append(Skipped(p, f"frame {name} is also in left/ and right/", name))
-            else:
+            if name in pairs:
+                disc.skipped.append(Skipped(p, f"frame {name} is also in left/" + ("" if left_only else " and right/"),
+                                            name))
+            elif twin is not None:
                 pairs[name] = (p, twin)
-        elif low.endswith("_right") and (low[:-6] + "_left") not in by_lower and (low[:-6] + "_left") not in unsure:
+            elif left_only:
+                pairs[name] = (p, None)
+            else:
+                disc.skipped.append(Skipped(p, f"no right image {name}_right.*", name))
+        elif low.endswith("_right") and (low[:-6] + "_left") not in by_lower and (low[:-6] + "_left") not in unsure \
+                and not left_only:
             disc.skipped.append(Skipped(p, f"no left image {stem[:-6]}_left.*", stem[:-6]))
 
-    if left_only and not pairs and not lefts and not rights:
-        # a plain folder of images: each is a frame (names ending _right have no left to go with)
+    if left_only and not lefts and not rights:
+        # a folder of photos: every image in it is a frame but the twins of a side-by-side pair
         for stem, p in side.items():
-            if not stem.lower().endswith(("_left", "_right")) and stem.lower() not in unsure:
+            low = stem.lower()
+            if low.endswith("_left") or low in unsure or \
+                    (low.endswith("_right") and low[:-6] + "_left" in by_lower):
+                continue
+            if stem in pairs:
+                disc.skipped.append(Skipped(p, f"frame {stem} is also {pairs[stem][0].name}", stem))
+            else:
                 pairs[stem] = (p, None)
 
     # listed once (a lookup per frame made discovery quadratic: minutes for 10 000 frames)

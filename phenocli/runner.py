@@ -21,9 +21,10 @@ from tqdm import tqdm
 from . import disparity_io
 from .atomic import Throttled, atomic_write_bytes, check_out_folder
 from .calibration import FORM_NONE, StereoCalibration, load_calibration, no_calibration, unused_calibrations
-from .detections import Detection, load_detections, read_frame_detections, write_coco, write_frame_detections
+from .detections import (Detection, boxes_found_on, load_detections, read_frame_detections, write_coco,
+                         write_frame_detections)
 from .errors import FrameError, PhenoError
-from .imagefiles import bit_depth, read_raw, to_bgr8
+from .imagefiles import bit_depth, read_raw, stored_size, to_bgr8
 from .inputs import Discovery, Frame, discover, read_frame_positions, read_plots
 from .pipeline import Pipeline
 from .reports import (atomic_write_csv, atomic_write_json, provenance, read_stalks_csv, sha256_file, sha256_listing,
@@ -77,9 +78,10 @@ def image_size(calib: StereoCalibration, frames: list[Frame]) -> tuple[int, int]
     return 0, 0
 
 
-def load_pair(frame: Frame, calib: StereoCalibration) -> tuple[np.ndarray, np.ndarray]:
-    """The frame's rectified left and right images (BGR uint8); right None for a left image alone."""
-    if frame.right is None:
+def load_pair(frame: Frame, calib: StereoCalibration, left_only: bool = False) -> tuple[np.ndarray, np.ndarray]:
+    """The frame's rectified left and right images (BGR uint8); right None for a left image alone,
+    and with ``left_only`` (a run that reads no depth: the right image is neither read nor needed)."""
+    if frame.right is None or left_only:
         left = to_bgr8(raw := read_raw(frame.left), bit_depth(raw) if raw.dtype == np.uint16 else 8)
         if calib.image_size is not None and tuple(calib.image_size) != (left.shape[1], left.shape[0]):
             raise FrameError(frame.left, f"is {left.shape[1]}×{left.shape[0]} but the calibration (or, when it names "
@@ -118,6 +120,7 @@ class Run:
                                        "plots.csv and disparity/; give another folder")
         # a run that reads no depth (detect, segment) takes left images alone, and no calibration
         reads_depth = pipeline.params("disparity") is not None or pipeline.params("width") is not None
+        self.reads_depth = reads_depth
         self.disc: Discovery = discover(Path(opts.input), left_only=not reads_depth)
         calib_path = Path(opts.calib) if opts.calib else Path(opts.input) / "calibration"
         self.warnings: list[str] = []
@@ -154,6 +157,12 @@ class Run:
             names = {f.name for f in self.disc.frames} | {s.name for s in self.disc.skipped}
             self.detections = load_detections(Path(opts.detections), names)
             self.det_sha = sha256_file(Path(opts.detections))
+            made_on = boxes_found_on(Path(opts.detections))
+            if made_on is not None and made_on != self._images_seen():
+                self._warn(f"{opts.detections}: its boxes were found on "
+                           + ("the images as they are" if made_on == "as-is" else "images rectified by another calibration")
+                           + " and this run " + ("uses them as they are" if self._images_seen() == "as-is" else
+                                                 "rectifies them") + ": the boxes may be off their stalks")
         self.models: dict[str, tuple] = {}  # kind -> (model, info), loaded before any work
         if pipeline.params("detect") is not None and self.detections is None:
             p = pipeline.params("detect")
@@ -164,23 +173,24 @@ class Run:
             boxes_only = self.detections is None or any(not d.has_mask for dl in self.detections.values() for d in dl)
             if boxes_only or not p["keep_existing"]:
                 self.models["segmenter"] = segment_stage.load_model(p["weights"], "segmenter", p["threads"])
-        self.positions = read_frame_positions(self.disc.frames_csv) if self.disc.frames_csv else {}
+        # positions and plots are the count's: a run without it does not read them (a photo folder
+        # may hold a frames.csv of its own kind)
+        counts = pipeline.params("count") is not None
+        self.positions = read_frame_positions(self.disc.frames_csv) if self.disc.frames_csv and counts else {}
         # plots are laid on the row by the frames' positions: without any, plots.csv is not read
         self.plots = read_plots(self.disc.plots_csv) if self.disc.plots_csv and self.positions else None
-        if self.disc.frames_csv:
+        if self.disc.frames_csv and counts:
             unplaced = [f.name for f in self.disc.frames if f.name not in self.positions]
             if unplaced:
                 self._warn(f"{self.disc.frames_csv}: no position for {len(unplaced)} frame(s), e.g. {unplaced[0]}: "
                            "they are counted per frame but not on the row")
         for note in self.disc.notes:
             self._warn(note)
-        if self.disc.plots_csv and not self.positions:
+        if self.disc.plots_csv and counts and not self.positions:
             self._warn(f"{self.disc.plots_csv}: ignored, because no frame has a position (frames.csv)")
         # the files each stage reads besides the outputs of earlier stages (pipeline.STAGE_INPUTS)
         sha = {kind: info["sha256"] for kind, (_, info) in self.models.items()}
-        # the networks see the rectified left image: another rectification is another image (images
-        # used as they are, by a rectified calibration or by none, are the same image either way)
-        seen = self.calib.sha256 if self.calib.needs_rectification else "as-is"
+        seen = self._images_seen()
         self.keys = pipeline.stage_keys({
             "disparity": self.calib.sha256,
             "detect": seen + sha.get("detector", "") + self.det_sha,
@@ -189,6 +199,11 @@ class Run:
             "count": self.calib.sha256,
         })
         self.result = RunResult(frames=len(self.disc.frames))
+
+    def _images_seen(self) -> str:
+        """What the networks see: 'as-is' (images used as they are, by a rectified calibration or by
+        none: the same image either way), else the sha256 of the calibration that rectifies them."""
+        return self.calib.sha256 if self.calib.needs_rectification else "as-is"
 
     def _warn(self, text: str) -> None:
         self.warnings.append(text)
@@ -421,7 +436,7 @@ class Run:
             return
         stage = stages[0]
         try:
-            pair = load_pair(frame, self.calib)
+            pair = load_pair(frame, self.calib, left_only=not self.reads_depth)
             disparity, dets = None, None
             for stage in stages:
                 if stage == "disparity":
@@ -513,8 +528,11 @@ class Run:
             src = self._masks_out(frame) if self.pipeline.params("segment") is not None else self._boxes_out(frame)
             if src.exists():
                 dets[frame.name] = read_frame_detections(src)
+            if self.calib.form == FORM_NONE:   # photos as they are: each its own size
+                h, w = stored_size(frame.left) or image_size(self.calib, [frame])
             frames.append((frame.name, str(frame.left.relative_to(self.disc.root)), w, h))
-        write_coco(self.out / "detections.json", frames, dets)
+        write_coco(self.out / "detections.json", frames, dets,
+                   {"description": f"phenocli {_version()} {self.pipeline.name}", "images": self._images_seen()})
         self.result.outputs.append(self.out / "detections.json")
 
     def execute(self) -> RunResult:

@@ -361,7 +361,12 @@ def test_the_depth_unit_that_fits_the_stereo_pair_is_found():
     errors = depth_unit_errors(*grey, raw, CAM.fx, CAM.baseline_m)
     assert errors[0.1] < 1.0 and min(v for u, v in errors.items() if u != 0.1) > 10.0   # grey levels
     assert better_depth_unit(errors, 1.0) == 0.1 and better_depth_unit(errors, 0.1) is None
-    # a unit whose disparities leave the image cannot be judged: no other unit is named instead of it
+    # a unit whose disparities leave the image is judged only by a unit that clearly beats the rest:
+    # a unit set ten times too small is found ...
+    mm = depth_unit_errors(*grey, depth_unit_pair(unit_mm=1.0)[2], CAM.fx, CAM.baseline_m)
+    assert better_depth_unit(mm, 0.1) == 1.0
+    assert better_depth_unit({0.1: math.inf, 0.2: 13.2, 0.25: 12.0, 0.5: 11.0, 1.0: 0.8, 10.0: math.inf}, 0.1) == 1.0
+    # ... but one finite unit alone (a pair textured on one side only) names nothing
     assert better_depth_unit({1.0: math.inf, 10.0: 15.0, 0.1: math.inf}, 1.0) is None
     # read at its unit, the disparities are the ones the pair was made with (whole pixels here)
     d = depth_to_disparity(raw, CAM.fx, CAM.baseline_m, 0.1)

@@ -185,3 +185,13 @@ def test_left_images_alone_are_frames_for_a_run_that_reads_no_depth(tmp_path):
     assert [f.name for f in discover(tmp_path / "c", left_only=True).frames] == ["IMG_1", "IMG_2"]
     with pytest.raises(PhenoError, match="no stereo pairs found"):
         discover(tmp_path / "c")
+    # one side-by-side photo does not hide the others; a photo named ..._right is a photo
+    touch(tmp_path / "c" / "plot3_left.jpg")
+    touch(tmp_path / "c" / "turn_right.jpg")
+    d = discover(tmp_path / "c", left_only=True)
+    assert [f.name for f in d.frames] == ["IMG_1", "IMG_2", "plot3", "turn_right"] and not d.skipped
+    # one frame twice (left/X and X_left): skipped as such
+    touch(tmp_path / "d" / "left" / "x.png")
+    touch(tmp_path / "d" / "x_left.png")
+    d = discover(tmp_path / "d", left_only=True)
+    assert [f.name for f in d.frames] == ["x"] and d.skipped[0].reason == "frame x is also in left/"

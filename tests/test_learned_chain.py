@@ -62,15 +62,30 @@ def test_detect_runs_on_left_images_alone_without_a_calibration(tmp_path):
     shutil.copy(EXAMPLE / "left" / "frame_0003.jpg", pair / "left")
     shutil.copy(EXAMPLE / "right" / "frame_0003.jpg", pair / "right")
     shutil.copytree(EXAMPLE / "calibration", pair / "calibration")
+    # a detect run reads no right image: a truncated one does not fail the frame
+    right = pair / "right" / "frame_0003.jpg"
+    right.write_bytes(right.read_bytes()[:5000])
     photos = tmp_path / "photos"
     photos.mkdir()
     shutil.copy(EXAMPLE / "left" / "frame_0003.jpg", photos)
+    # a portrait photo of another size, and a frames.csv of the folder's own kind, which detect does not read
+    import cv2
+    cv2.imwrite(str(photos / "portrait.png"), cv2.rotate(cv2.imread(str(EXAMPLE / "left" / "frame_0005.jpg")),
+                                                          cv2.ROTATE_90_CLOCKWISE))
+    (photos / "frames.csv").write_text("filename,time\nframe_0003.jpg,12:00\n")
     for folder, out in ((pair, tmp_path / "d_pair"), (photos, tmp_path / "d_photos")):
         r = CliRunner().invoke(app, ["detect", str(folder), "--out", str(out), "-q"])
         assert r.exit_code == 0, r.output
     a = json.loads((tmp_path / "d_pair" / "detections.json").read_text())["annotations"]
-    b = json.loads((tmp_path / "d_photos" / "detections.json").read_text())["annotations"]
+    coco = json.loads((tmp_path / "d_photos" / "detections.json").read_text())
+    sizes = {im["file_name"]: (im["width"], im["height"]) for im in coco["images"]}
+    assert sizes == {"frame_0003.jpg": (1280, 960), "portrait.png": (960, 1280)}   # each photo its own size
+    first = next(im["id"] for im in coco["images"] if im["file_name"] == "frame_0003.jpg")
+    b = [x for x in coco["annotations"] if x["image_id"] == first]
     assert len(a) >= 5 and [x["bbox"] for x in a] == [x["bbox"] for x in b]
+    # the file says what its boxes were found on, for a later run to compare with its own
+    from phenocli.detections import boxes_found_on
+    assert boxes_found_on(tmp_path / "d_photos" / "detections.json") == "as-is"
     run = json.loads((tmp_path / "d_photos" / "run.json").read_text())
     assert run["calibration"]["form"] == "none" and any("unrectified" in w for w in run["result"]["warnings"])
     # a run that reads depth still needs the pair and its calibration
