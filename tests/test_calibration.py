@@ -711,3 +711,18 @@ def test_boxes_made_without_a_rectifying_calibration_are_stale_once_one_is_given
         (folder / "calibration" / name).unlink()
     write_rectified(folder / "calibration" / "calib.yaml", rig)   # images used as they are: the same boxes
     assert key() == bare
+    # boxes found on the images as they are, given to a run that rectifies them: said
+    import json
+    dets = tmp_path / "dets.json"
+    dets.write_text(json.dumps({"info": {"images": "as-is"}, "categories": [{"id": 1, "name": "stalk"}],
+                                "images": [{"id": 1, "file_name": "left/a.png", "width": W, "height": H}],
+                                "annotations": [{"id": 1, "image_id": 1, "category_id": 1, "bbox": [10, 10, 20, 200]}]}))
+    seg = load_pipeline("segment")
+
+    def warnings():
+        return Run(seg, RunOptions(input=folder, out=tmp_path / "out", detections=dets, dry_run=True)).warnings
+
+    assert not any("boxes may be off" in w for w in warnings())
+    (folder / "calibration" / "calib.yaml").unlink()
+    write_ros_pair(folder / "calibration", rig)
+    assert any("its boxes were found on the images as they are and this run rectifies them" in w for w in warnings())
