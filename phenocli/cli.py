@@ -93,7 +93,8 @@ def _run(pipeline_ref: str, input: Path, out: Path, calib, detections, sets, for
         if dry_run:
             typer.echo("\n".join(dry_run_lines(bags, out, bag_opts, single)))
             return
-        runs = prepare_bags(bags, out, bag_opts, single, lambda t: typer.echo(t, err=True))
+        reads_depth = pipeline.params("disparity") is not None or pipeline.params("width") is not None
+        runs = prepare_bags(bags, out, bag_opts, single, lambda t: typer.echo(t, err=True), needs_calibration=reads_depth)
     except PhenoError as exc:
         _fatal(exc)
     failed: list[tuple[str, str, str]] = []

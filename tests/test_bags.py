@@ -7,6 +7,7 @@ compared with what was written, so the ground truth is known by construction.
 
 from __future__ import annotations
 
+import json
 import shutil
 import struct
 from pathlib import Path
@@ -452,6 +453,11 @@ def test_uncalibrated_camera_info_is_a_note_and_a_batch_goes_on(tmp_path):
     assert len(list((tmp_path / "out" / "b_good" / "disparity").glob("*.npy"))) == 2
     bad = pd.read_csv(tmp_path / "out" / "failures.csv")
     assert bad["source"].tolist() == [str(drives / "a_uncalibrated.bag")] and "--calib" in bad["problem"][0]
+    # detecting needs no calibration: the bag's frames are taken as they are
+    r = CliRunner().invoke(app, ["detect", str(drives / "a_uncalibrated.bag"), "--out", str(tmp_path / "det"), "-q"])
+    assert r.exit_code == 0, r.output
+    run = json.loads((tmp_path / "det" / "run.json").read_text())
+    assert run["calibration"]["form"] == "none" and run["inputs"]["frames"] == 2
 
 
 def test_damage_in_a_batch_is_recorded_and_a_clean_rerun_clears_it(tmp_path):

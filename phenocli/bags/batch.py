@@ -60,11 +60,11 @@ def run_names(bags: list[Path]) -> list[str]:
 
 
 def prepare_bags(bags: list[Path], out: Path, opts: ExtractOptions, single: bool,
-                 log: Callable[[str], None]) -> list[BagRun]:
+                 log: Callable[[str], None], needs_calibration: bool = True) -> list[BagRun]:
     """Extract every bag; a bag that fails is kept with its problem (PhenoError when it is the only one).
 
-    A bag without a usable calibration (no CameraInfo and no --calib) is a problem too: every
-    pipeline needs one.
+    A bag without a usable calibration (no CameraInfo and no --calib) is a problem too for a
+    pipeline that reads depth (``needs_calibration``); detect and segment take its frames as they are.
     """
     runs = []
     for bag, name in zip(bags, run_names(bags)):
@@ -74,7 +74,7 @@ def prepare_bags(bags: list[Path], out: Path, opts: ExtractOptions, single: bool
             if res.frames == 0:
                 raise PhenoError(bag, f"no stereo pairs extracted ({res.unmatched_left} left and "
                                       f"{res.unmatched_right} right images without a partner)")
-            if not (run_out / "frames" / "calibration").is_dir():
+            if needs_calibration and not (run_out / "frames" / "calibration").is_dir():
                 raise PhenoError(bag, "the bag has no usable CameraInfo for both cameras: pass --calib")
         except PhenoError as exc:
             if single:
