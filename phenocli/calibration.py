@@ -209,27 +209,19 @@ class StereoCalibration:
         """
         if self.form == FORM_NONE:
             return left, right
-        if right is None:
-            if not isinstance(left, np.ndarray) or left.ndim not in (2, 3):
-                raise ValueError("left image must be a 2-D or 3-D numpy array")
-            self.fix_image_size((left.shape[1], left.shape[0]))
-            if not self.needs_rectification:
-                return left, None
-            l1, l2 = self._maps((left.shape[1], left.shape[0]))[0]
-            return cv2.remap(left, l1, l2, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT), None
         for name, image in (("left", left), ("right", right)):
-            if not isinstance(image, np.ndarray) or image.ndim not in (2, 3):
+            if image is not None and (not isinstance(image, np.ndarray) or image.ndim not in (2, 3)):
                 raise ValueError(f"{name} image must be a 2-D or 3-D numpy array")
-        (hl, wl), (hr, wr) = left.shape[:2], right.shape[:2]
-        if (hl, wl) != (hr, wr):
-            raise PhenoError(None, f"left image is {wl}x{hl} but right image is {wr}x{hr}")
+        hl, wl = left.shape[:2]
+        if right is not None and right.shape[:2] != (hl, wl):
+            raise PhenoError(None, f"left image is {wl}x{hl} but right image is {right.shape[1]}x{right.shape[0]}")
         self.fix_image_size((wl, hl))
         if not self.needs_rectification:
             return left, right
         (l1, l2), (r1, r2) = self._maps((wl, hl))
         return (
             cv2.remap(left, l1, l2, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT),
-            cv2.remap(right, r1, r2, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT),
+            None if right is None else cv2.remap(right, r1, r2, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT),
         )
 
     def depth_m(self, disparity: np.ndarray | float) -> np.ndarray:

@@ -76,9 +76,7 @@ def _run(pipeline_ref: str, input: Path, out: Path, calib, detections, sets, for
     try:
         from_set = [parse_override(s) for s in (sets or [])]
         for stage, param, value, said in extra or []:
-            same = (lambda a, b: Path(str(a)).resolve() == Path(str(b)).resolve()) if param == "weights" else \
-                (lambda a, b: a == b)
-            clash = [v for st, pa, v in from_set if (st, pa) == (stage, param) and not same(v, value)]
+            clash = [v for st, pa, v in from_set if (st, pa) == (stage, param) and not _same_setting(param, v, value)]
             if clash:
                 raise PhenoError(None, f"{said} and --set {stage}.{param}={clash[-1]} set the same thing to two "
                                        "values: give one")
@@ -93,8 +91,8 @@ def _run(pipeline_ref: str, input: Path, out: Path, calib, detections, sets, for
         if dry_run:
             typer.echo("\n".join(dry_run_lines(bags, out, bag_opts, single)))
             return
-        reads_depth = pipeline.params("disparity") is not None or pipeline.params("width") is not None
-        runs = prepare_bags(bags, out, bag_opts, single, lambda t: typer.echo(t, err=True), needs_calibration=reads_depth)
+        runs = prepare_bags(bags, out, bag_opts, single, lambda t: typer.echo(t, err=True),
+                            needs_calibration=pipeline.reads_depth)
     except PhenoError as exc:
         _fatal(exc)
     failed: list[tuple[str, str, str]] = []
@@ -205,6 +203,11 @@ def count(input: Path = InputArg, out: Path = OutOpt, detections: Optional[Path]
         extra.append(_option_override("--merge-tol-m", "count", "merge_tol_m", merge_tol_m))
     _run(str(config) if config else str(shipped("count")), input, out, calib, detections, set, force, dry_run, overlays, quiet, extra, bag_opts=_bag_options(calib, left, right, start, end, every, min_travel_m, quiet,
                                                    tolerance_s=tolerance, position=position, base_frame=base_frame))
+
+
+def _same_setting(param: str, a, b) -> bool:
+    """Whether two values of one setting agree (a weights file named two ways is one file)."""
+    return Path(str(a)).resolve() == Path(str(b)).resolve() if param == "weights" else a == b
 
 
 def _option_override(option: str, stage: str, param: str, value) -> tuple[str, str, object, str]:

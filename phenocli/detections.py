@@ -158,7 +158,7 @@ def _check_rle(seg: dict, path: Path, ann_id) -> None:
         raise PhenoError(path, f"annotation {ann_id}: RLE 'counts' do not describe a {size[0]}×{size[1]} mask")
 
 
-def _load_coco(path: Path, known: set[str]) -> dict[str, list[Detection]]:
+def _load_coco(path: Path, known: set[str]) -> tuple[dict[str, list[Detection]], dict]:
     try:
         data = json.loads(path.read_text())
     except (OSError, UnicodeDecodeError) as exc:
@@ -206,7 +206,7 @@ def _load_coco(path: Path, known: set[str]) -> dict[str, list[Detection]]:
             rle = seg
         lean = _lean(ann.get("lean"), path, ann_id)
         out[id_to_name[ann["image_id"]]].append(Detection(det_id, x, y, x + w, y + h, score, polys, rle, path, lean))
-    return out
+    return out, data.get("info") if isinstance(data.get("info"), dict) else {}
 
 
 def _lean(value, path: Path, ann_id) -> int | None:
@@ -250,27 +250,28 @@ def _load_csv(path: Path, known: set[str]) -> dict[str, list[Detection]]:
     return out
 
 
-def boxes_found_on(path: Path) -> str | None:
-    """What images a phenocli detections file's boxes were found on (``info.images`` that
-    ``phenocli detect`` writes: 'as-is', or the sha256 of the rectifying calibration); None for
-    another tool's file or a CSV."""
-    if Path(path).suffix.lower() != ".json":
-        return None
-    try:
-        info = json.loads(Path(path).read_text(encoding="utf-8")).get("info")
-    except (OSError, ValueError, AttributeError):
-        return None
-    return info.get("images") if isinstance(info, dict) and isinstance(info.get("images"), str) else None
+def boxes_found_on(info: dict) -> str | None:
+    """What images a phenocli detections file's boxes were found on, from its COCO ``info``
+    (:func:`read_detections`; ``images``, which ``phenocli detect`` writes: 'as-is', or the sha256 of
+    the rectifying calibration); None for another tool's file or a CSV."""
+    images = info.get("images")
+    return images if isinstance(images, str) else None
 
 
-def load_detections(path: Path, frame_names: set[str]) -> dict[str, list[Detection]]:
-    """Return {frame name: detections}. Raises PhenoError for a bad file or one naming unknown images."""
+def read_detections(path: Path, frame_names: set[str]) -> tuple[dict[str, list[Detection]], dict]:
+    """({frame name: detections}, the file's COCO ``info``; {} for a CSV or a file without one).
+    Raises PhenoError for a bad file or one naming unknown images."""
     path = Path(path)
     if not path.is_file():
         raise PhenoError(path, "detections file does not exist")
     if path.suffix.lower() == ".csv":
-        return _load_csv(path, frame_names)
+        return _load_csv(path, frame_names), {}
     return _load_coco(path, frame_names)
+
+
+def load_detections(path: Path, frame_names: set[str]) -> dict[str, list[Detection]]:
+    """Return {frame name: detections} (:func:`read_detections` without the file's info)."""
+    return read_detections(path, frame_names)[0]
 
 
 def to_annotation(det: Detection, image_id: int, ann_id: int) -> dict:

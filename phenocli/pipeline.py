@@ -67,6 +67,12 @@ class Pipeline:
     def to_dict(self) -> dict:
         return {"name": self.name, "source": self.source, "stages": [{n: p} for n, p in self.stages]}
 
+    @property
+    def reads_depth(self) -> bool:
+        """Whether the pipeline reads disparity (its disparity or width stage): one that does not
+        (detect, segment) takes left images alone and needs no calibration."""
+        return self.params("disparity") is not None or self.params("width") is not None
+
     def params(self, stage: str) -> dict | None:
         for n, p in self.stages:
             if n == stage:

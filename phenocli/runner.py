@@ -21,7 +21,7 @@ from tqdm import tqdm
 from . import disparity_io
 from .atomic import Throttled, atomic_write_bytes, check_out_folder
 from .calibration import FORM_NONE, StereoCalibration, load_calibration, no_calibration, unused_calibrations
-from .detections import (Detection, boxes_found_on, load_detections, read_frame_detections, write_coco,
+from .detections import (Detection, boxes_found_on, read_detections, read_frame_detections, write_coco,
                          write_frame_detections)
 from .errors import FrameError, PhenoError
 from .imagefiles import bit_depth, read_raw, stored_size, to_bgr8
@@ -82,10 +82,9 @@ def load_pair(frame: Frame, calib: StereoCalibration, left_only: bool = False) -
     """The frame's rectified left and right images (BGR uint8); right None for a left image alone,
     and with ``left_only`` (a run that reads no depth: the right image is neither read nor needed)."""
     if frame.right is None or left_only:
-        left = to_bgr8(raw := read_raw(frame.left), bit_depth(raw) if raw.dtype == np.uint16 else 8)
-        if calib.image_size is not None and tuple(calib.image_size) != (left.shape[1], left.shape[0]):
-            raise FrameError(frame.left, f"is {left.shape[1]}×{left.shape[0]} but the calibration (or, when it names "
-                                         f"no size, the first frame) is {calib.image_size[0]}×{calib.image_size[1]}")
+        raw = read_raw(frame.left)
+        left = to_bgr8(raw, bit_depth(raw) if raw.dtype == np.uint16 else 8)
+        _check_calibrated_size(frame, left, calib)
         return calib.rectify(left, None)
     raw_l, raw_r = read_raw(frame.left), read_raw(frame.right)
     if raw_l.dtype == raw_r.dtype == np.uint16:
@@ -97,10 +96,15 @@ def load_pair(frame: Frame, calib: StereoCalibration, left_only: bool = False) -
         right = to_bgr8(raw_r, bit_depth(raw_r) if raw_r.dtype == np.uint16 else 8)
     if left.shape != right.shape:
         raise FrameError(frame.right, f"is {right.shape[1]}×{right.shape[0]} but the left image is {left.shape[1]}×{left.shape[0]}")
+    _check_calibrated_size(frame, left, calib)
+    return calib.rectify(left, right)
+
+
+def _check_calibrated_size(frame: Frame, left: np.ndarray, calib: StereoCalibration) -> None:
+    """FrameError when the frame's left image is not the size its calibration is for."""
     if calib.image_size is not None and tuple(calib.image_size) != (left.shape[1], left.shape[0]):
         raise FrameError(frame.left, f"is {left.shape[1]}×{left.shape[0]} but the calibration (or, when it names "
                                      f"no size, the first frame) is {calib.image_size[0]}×{calib.image_size[1]}")
-    return calib.rectify(left, right)
 
 
 def _version() -> str:
@@ -119,12 +123,10 @@ class Run:
             raise PhenoError(self.out, "--out is the input folder: the reports would overwrite its frames.csv, "
                                        "plots.csv and disparity/; give another folder")
         # a run that reads no depth (detect, segment) takes left images alone, and no calibration
-        reads_depth = pipeline.params("disparity") is not None or pipeline.params("width") is not None
-        self.reads_depth = reads_depth
-        self.disc: Discovery = discover(Path(opts.input), left_only=not reads_depth)
+        self.disc: Discovery = discover(Path(opts.input), left_only=not pipeline.reads_depth)
         calib_path = Path(opts.calib) if opts.calib else Path(opts.input) / "calibration"
         self.warnings: list[str] = []
-        if not reads_depth and not opts.calib and not calib_path.exists():
+        if not pipeline.reads_depth and not opts.calib and not calib_path.exists():
             self.calib = no_calibration()
             self._warn(f"{Path(opts.input)}: no calibration/: boxes are in the images' own pixels, unrectified (a "
                        "width or count run rectifies the frames first: detect those with their calibration)")
@@ -155,9 +157,9 @@ class Run:
         if opts.detections is not None:
             # frames skipped for a missing twin may be named too: they are already in failures.csv
             names = {f.name for f in self.disc.frames} | {s.name for s in self.disc.skipped}
-            self.detections = load_detections(Path(opts.detections), names)
+            self.detections, info = read_detections(Path(opts.detections), names)
             self.det_sha = sha256_file(Path(opts.detections))
-            made_on = boxes_found_on(Path(opts.detections))
+            made_on = boxes_found_on(info)
             if made_on is not None and made_on != self._images_seen():
                 self._warn(f"{opts.detections}: its boxes were found on "
                            + ("the images as they are" if made_on == "as-is" else "images rectified by another calibration")
@@ -224,7 +226,7 @@ class Run:
         (:func:`phenocli.disparity_io.depth_unit_errors`); a frame that cannot be read is passed
         over for the next, up to ``tries``, and left to fail on its own later.
         """
-        if self.pipeline.params("disparity") is None and self.pipeline.params("width") is None:
+        if not self.pipeline.reads_depth:
             return
         unit = self._depth_unit_mm()
         units = tuple(sorted(set(disparity_io.DEPTH_UNITS_MM) | {unit}))
@@ -436,7 +438,7 @@ class Run:
             return
         stage = stages[0]
         try:
-            pair = load_pair(frame, self.calib, left_only=not self.reads_depth)
+            pair = load_pair(frame, self.calib, left_only=not self.pipeline.reads_depth)
             disparity, dets = None, None
             for stage in stages:
                 if stage == "disparity":
@@ -520,7 +522,8 @@ class Run:
     def _write_detections(self) -> None:
         """OUT/detections.json: every frame's learned boxes and masks, in COCO, for a person or another stage."""
         failed = {f["frame"] for f in self.result.failures}
-        h, w = image_size(self.calib, self.disc.frames)
+        own_sizes = self.calib.form == FORM_NONE   # photos as they are: each its own size
+        h, w = (0, 0) if own_sizes else image_size(self.calib, self.disc.frames)
         frames, dets = [], {}
         for frame in self.disc.frames:
             if frame.name in failed:
@@ -528,7 +531,7 @@ class Run:
             src = self._masks_out(frame) if self.pipeline.params("segment") is not None else self._boxes_out(frame)
             if src.exists():
                 dets[frame.name] = read_frame_detections(src)
-            if self.calib.form == FORM_NONE:   # photos as they are: each its own size
+            if own_sizes:
                 h, w = stored_size(frame.left) or image_size(self.calib, [frame])
             frames.append((frame.name, str(frame.left.relative_to(self.disc.root)), w, h))
         write_coco(self.out / "detections.json", frames, dets,
@@ -607,7 +610,7 @@ class Run:
     def _dry_disparity(self, f: Frame) -> str:
         """Where a frame's disparity would come from, as :meth:`_disparity` decides ('' when the
         pipeline reads none)."""
-        if self.pipeline.params("disparity") is None and self.pipeline.params("width") is None:
+        if not self.pipeline.reads_depth:
             return ""
         if f.disparity or f.depth:
             return "disparity from input"

@@ -84,8 +84,9 @@ def test_detect_runs_on_left_images_alone_without_a_calibration(tmp_path):
     b = [x for x in coco["annotations"] if x["image_id"] == first]
     assert len(a) >= 5 and [x["bbox"] for x in a] == [x["bbox"] for x in b]
     # the file says what its boxes were found on, for a later run to compare with its own
-    from phenocli.detections import boxes_found_on
-    assert boxes_found_on(tmp_path / "d_photos" / "detections.json") == "as-is"
+    from phenocli.detections import boxes_found_on, read_detections
+    _, info = read_detections(tmp_path / "d_photos" / "detections.json", {"frame_0003", "portrait"})
+    assert boxes_found_on(info) == "as-is"
     run = json.loads((tmp_path / "d_photos" / "run.json").read_text())
     assert run["calibration"]["form"] == "none" and any("unrectified" in w for w in run["result"]["warnings"])
     # a run that reads depth still needs the pair and its calibration

@@ -15,6 +15,7 @@ BGR uint8 snip and gives a bool mask.
 
 from __future__ import annotations
 
+import cv2
 import numpy as np
 import torch
 import torch.nn.functional as F
@@ -124,7 +125,6 @@ def segment(model: nn.Module, snip_bgr_uint8: np.ndarray, threshold: float = 0.5
     s = snip_scale(h, w, size.get("height"), size.get("max_width"), size.get("max_side", MAX_SNIP_SIDE))
     nh, nw = max(1, round(h * s)), max(1, round(w * s))
     if (nh, nw) != (h, w):
-        import cv2
         snip = cv2.resize(snip, (nw, nh), interpolation=cv2.INTER_AREA if s < 1 else cv2.INTER_LINEAR)
     model.eval()
     with torch.no_grad():
