@@ -88,7 +88,7 @@ class Pipeline:
         """
         from . import __version__
         h = hashlib.sha256(f"phenocli {__version__}|{extra}".encode())
-        keyed = {k: v for k, v in (self.params(stage) or {}).items() if k not in SPEED_ONLY}
+        keyed = {k: v for k, v in (self.params(stage) or {}).items() if k not in SPEED_ONLY | FRAME_KEYED}
         h.update(json.dumps([stage, keyed], sort_keys=True, default=str).encode())
         for dep in STAGE_INPUTS.get(stage, ()):
             if self.params(dep) is not None:
@@ -103,6 +103,11 @@ class Pipeline:
 # Settings that change how fast a stage runs, not what it finds (torch's thread count: the same
 # boxes and masks to float rounding), so changing them does not make earlier outputs stale.
 SPEED_ONLY = frozenset({"threads"})
+
+# Settings that apply to some frames only, so the runner keys them into those frames' outputs
+# (Runner._done_key) instead of the stage key: the unit of a depth PNG changes nothing for a frame
+# whose disparity is computed from its pair, nor for the widths read on that disparity.
+FRAME_KEYED = frozenset({"depth_png_unit_mm"})
 
 # Which earlier stages' outputs each stage reads. The detector sees only the images; the segmenter
 # the boxes; widths the disparity, boxes and masks; counts the widths (and through them the rest).

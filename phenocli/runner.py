@@ -246,8 +246,9 @@ class Run:
                 how = (f"--set disparity.depth_png_unit_mm={better:g}" if self.pipeline.params("disparity") is not None
                        else f"add '- disparity: {{depth_png_unit_mm: {better:g}}}' as the pipeline's first stage "
                             "(frames with a depth PNG are not matched)")
+                why = " (a RealSense D405 stores 0.1 mm units)" if better == 0.1 else ""
                 raise PhenoError(frame.depth, f"its depths fit the stereo pair at {better:g} mm a stored unit, not at "
-                                              f"the {unit:g} mm set: {how} (a RealSense D405 stores 0.1 mm units)")
+                                              f"the {unit:g} mm set: {how}{why}")
             return
 
     def _check_image_size(self, tries: int = 5) -> None:
@@ -339,7 +340,10 @@ class Run:
         return self._target(stage, frame).exists()
 
     def _done_key(self, stage: str, frame: Frame) -> str:
-        return f"{self.keys[stage]}/{self._signature(frame)}"
+        key = f"{self.keys[stage]}/{self._signature(frame)}"
+        if frame.depth is not None and frame.disparity is None and stage in ("disparity", "width"):
+            key += f"/depth unit {self._depth_unit_mm():g} mm"   # pipeline.FRAME_KEYED
+        return key
 
     def _mark_done(self, stage: str, frame: Frame) -> None:
         self.state.setdefault(stage, {})[frame.name] = self._done_key(stage, frame)

@@ -352,6 +352,44 @@ def test_new_detections_keep_disparity_and_replaced_inputs_are_redone(tmp_path):
     assert "1 frame(s) processed, 1 already done" in r.output
 
 
+
+def test_a_new_depth_unit_redoes_only_the_frames_given_depth_pngs(tmp_path, monkeypatch):
+    from phenocli import disparity_io
+    from phenocli.calibration import load_calibration
+    from phenocli.synth import write_scene
+    scene = tmp_path / "scene"
+    write_scene(scene, frames=2, seed=4, width=320, height=240)
+    cal = load_calibration(scene / "calibration")
+    truth = np.load(scene / "truth" / "disparity" / "frame_0000.npy")
+    depth_mm = np.where(np.isfinite(truth) & (truth > 0), cal.fx * cal.baseline_m * 1000.0 / truth, 0)
+    (scene / "depth").mkdir()
+    cv2.imwrite(str(scene / "depth" / "frame_0000.png"), np.round(depth_mm).astype(np.uint16))
+    shutil.rmtree(scene / "truth" / "disparity")
+    out = tmp_path / "out"
+    args = ("width", scene, "-d", scene / "truth" / "coco.json", "-o", out, "-q",
+            "--set", "disparity.num_disparities=64")
+    r = invoke(*args)
+    assert r.exit_code == 0, r.output
+    matched = out / "disparity" / "frame_0001.npy"            # frame_0001 has no depth PNG
+    assert matched.exists() and not (out / "disparity" / "frame_0000.npy").exists()
+    stamps = {p.name: p.stat().st_mtime_ns for p in (matched, out / "stalks" / "frame_0001.csv")}
+    before = pd.read_csv(out / "stalks" / "frame_0000.csv")
+    r = invoke(*args, "--set", "disparity.depth_png_unit_mm=1.05")
+    assert r.exit_code == 2 and r.output.rstrip().endswith("not at the 1.05 mm set: --set disparity.depth_png_unit_mm=1")
+    # a pair that cannot tell (as an untextured one cannot) lets the set unit through
+    monkeypatch.setattr(disparity_io, "better_depth_unit", lambda errors, unit_mm: None)
+    r = invoke(*args, "--set", "disparity.depth_png_unit_mm=1.05")
+    assert r.exit_code == 0, r.output
+    assert "1 frame(s) processed, 1 already done" in r.output
+    assert {p.name: p.stat().st_mtime_ns for p in (matched, out / "stalks" / "frame_0001.csv")} == stamps
+    after = pd.read_csv(out / "stalks" / "frame_0000.csv")
+    ok = before["depth_m"].notna() & after["depth_m"].notna()
+    ratio = after["depth_m"][ok] / before["depth_m"][ok]
+    # the scene grows by the unit's 5 %; the row read at the set height moves with it, so a leaning
+    # stalk's depth there may grow a little more
+    assert ok.sum() >= 5 and ratio.min() > 1.049 and ratio.median() == pytest.approx(1.05, abs=0.005)
+    assert "0 frame(s) processed, 2 already done" in invoke(*args, "--set", "disparity.depth_png_unit_mm=1.05").output
+
 def test_stale_reports_do_not_survive_a_rerun(folder):
     inp, coco, out = folder
     assert invoke("width", inp, "-d", coco, "-o", out, "-q").exit_code == 0
