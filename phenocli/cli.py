@@ -380,6 +380,9 @@ def stems_synth(out: Path = typer.Argument(..., help="Folder to write the night 
     from .stems.nightsynth import write_night_scenes
     if count < 1:
         _fatal(PhenoError(None, "--count must be >= 1"))
+    blocked = next((p for p in (out, *out.parents) if p.exists() and not p.is_dir()), None)
+    if blocked is not None:
+        _fatal(PhenoError(out, "exists and is not a folder" if blocked == out else f"{blocked} is a file, not a folder"))
     names = write_night_scenes(out, count, seed=seed)
     typer.echo(f"stems-synth: wrote {len(names)} image(s) to {out}")
 

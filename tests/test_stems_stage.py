@@ -405,3 +405,60 @@ def test_stem_training_refuses_a_mask_of_another_size(tmp_path):
     cv2.imwrite(str(tmp_path / "masks" / "a.png"), cv2.resize(truth.astype(np.uint8) * 255, (2 * W, 2 * H)))
     with pytest.raises(PhenoError, match=f"a.png: truth mask is {2 * W}×{2 * H} but the image is {W}×{H}"):
         load_stem_set(tmp_path)
+
+
+def test_files_stems_did_not_write_are_never_overwritten_or_removed(tmp_path):
+    from phenocli.stems.nightsynth import write_night_scenes
+    data = tmp_path / "night"
+    write_night_scenes(data, 2, seed=11, width=160, height=120)
+    truth = {p.name: p.read_bytes() for p in (data / "masks").iterdir()}
+    runner = CliRunner()
+    # into the dataset itself, whose masks/ is the truth: refused, the truth as it was
+    r = runner.invoke(app, ["stems", str(data), "--out", str(data), "--method", "dem", "-q"])
+    assert r.exit_code == 2 and r.output.count("\n") == 1
+    assert r.output.startswith(f"phenocli: {data / 'masks'}: holds files phenocli stems did not write")
+    assert {p.name: p.read_bytes() for p in (data / "masks").iterdir()} == truth
+    # a folder holding the user's own masks, or another tool's report
+    mine = tmp_path / "mine"
+    (mine / "masks" / "manual").mkdir(parents=True)
+    (mine / "masks" / "manual" / "important.png").write_bytes(b"x")
+    r = runner.invoke(app, ["stems", str(data), "--out", str(mine), "--method", "dem", "-q"])
+    assert r.exit_code == 2 and (mine / "masks" / "manual" / "important.png").read_bytes() == b"x"
+    other = tmp_path / "other"
+    other.mkdir()
+    (other / "run.json").write_text("{}")
+    r = runner.invoke(app, ["stems", str(data), "--out", str(other), "--method", "dem", "-q"])
+    assert r.exit_code == 2 and f"{other / 'run.json'}: not written by phenocli stems" in r.output
+    assert (other / "run.json").read_text() == "{}"
+    # its own folder, run again (and forced) as before
+    out = tmp_path / "out"
+    for extra in ([], [], ["--force"]):
+        r = runner.invoke(app, ["stems", str(data), "--out", str(out), "--method", "dem", "-q", *extra])
+        assert r.exit_code == 0, r.output
+    assert sorted(p.name for p in (out / "masks").iterdir()) == sorted(truth)
+
+
+def test_stem_weights_given_for_the_other_method_and_settings_out_of_range_are_refused(folder, tmp_path):
+    runner = CliRunner()
+    base = ["stems", str(folder / "images"), "--out", str(tmp_path / "o"), "-q"]
+    cases = [
+        (["--method", "cascade", "--cascade", "weights/stems_maskrcnn.pt"],
+         "weights/stems_maskrcnn.pt: weights trained for the maskrcnn method (`phenocli train stems`), given as --cascade"),
+        (["--method", "maskrcnn", "--maskrcnn", "weights/stems_cascade.pt"],
+         "weights/stems_cascade.pt: weights trained for the cascade method (`phenocli train cascade`), given as --maskrcnn"),
+        (["--method", "dem", "--min-score", "2"], "--min-score must be between 0 and 1, got 2"),
+        (["--method", "dem", "--min-score", "-1"], "--min-score must be between 0 and 1, got -1"),
+        (["--method", "dem", "--dem-param", "min_dual_fraction=5"], "--dem-param min_dual_fraction=5: a fraction, at most 1"),
+        (["--method", "dem", "--dem-param", "canny_low=100", "--dem-param", "canny_high=10"],
+         "--dem-param canny_low=100 is above canny_high=10"),
+    ]
+    for extra, text in cases:
+        r = runner.invoke(app, base + extra)
+        assert r.exit_code == 2 and r.output == f"phenocli: {text}\n", r.output
+    assert not (tmp_path / "o").exists()
+
+
+def test_stems_synth_into_a_file_is_one_line(tmp_path):
+    (tmp_path / "afile").write_text("")
+    r = CliRunner().invoke(app, ["stems-synth", str(tmp_path / "afile"), "--count", "1"])
+    assert r.exit_code == 2 and r.output == f"phenocli: {tmp_path / 'afile'}: exists and is not a folder\n"

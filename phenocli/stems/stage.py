@@ -100,6 +100,12 @@ def parse_dem_params(items: list[str]):
     params = DemParams(**values)
     if params.segmentation not in ("pcnn", "otsu"):
         raise PhenoError(None, "--dem-param segmentation must be pcnn or otsu")
+    if params.min_dual_fraction > 1:
+        raise PhenoError(None, f"--dem-param min_dual_fraction={params.min_dual_fraction:g}: a fraction, at most 1")
+    if params.canny_low > params.canny_high:
+        raise PhenoError(None, f"--dem-param canny_low={params.canny_low:g} is above canny_high={params.canny_high:g}")
+    if params.pcnn_iterations < 1:
+        raise PhenoError(None, "--dem-param pcnn_iterations must be at least 1")
     return params
 
 
@@ -108,13 +114,21 @@ def _weights(param: Path | None, name: str) -> Path:
     return Path(param) if param else WEIGHTS_DIR / WEIGHTS[name]
 
 
-def _load(path: Path, score_threshold: float):
-    """The stem Mask R-CNN of ``path``, ready for inference, keeping instances down to ``score_threshold``."""
+def _load(path: Path, score_threshold: float, role: str = "maskrcnn"):
+    """The stem Mask R-CNN of ``path`` for ``role`` (``maskrcnn``: on whole images, ``cascade``: on
+    the duality-edge method's regions), ready for inference, keeping instances down to
+    ``score_threshold``. The two are one architecture, so the file's training meta tells them apart."""
     from ..models.inference import prepare_for_inference
     from ..models.weights import load_weights
+    train = "cascade" if role == "cascade" else "stems"
     if not path.exists():
-        raise PhenoError(path, "stem Mask R-CNN weights file does not exist (train one with `phenocli train stems`)")
-    model, _ = load_weights(path, "stem_maskrcnn")
+        raise PhenoError(path, f"stem Mask R-CNN weights file does not exist (train one with `phenocli train {train}`)")
+    model, info = load_weights(path, "stem_maskrcnn")
+    made_for = info["meta"].get("cascade")
+    if made_for is not None and bool(made_for) != (role == "cascade"):
+        flag = "--cascade" if role == "cascade" else "--maskrcnn"
+        raise PhenoError(path, f"weights trained for the {'cascade' if made_for else 'maskrcnn'} method "
+                               f"(`phenocli train {'cascade' if made_for else 'stems'}`), given as {flag}")
     # the file's own floor (0.3 for the shipped ones) would hide instances a lower --min-score asks for
     heads = getattr(model, "roi_heads", None)
     if heads is not None and getattr(heads, "score_thresh", 0.0) > score_threshold:
@@ -161,6 +175,24 @@ def _png(mask: np.ndarray) -> bytes:
     return cv2.imencode(".png", np.asarray(mask, np.uint8) * 255)[1].tobytes()
 
 
+def _check_ours(out: Path) -> None:
+    """PhenoError unless what a run rewrites or clears in ``out`` (masks/, overlays/, the reports)
+    is absent or was written by phenocli stems, whose state file marks the folder as its own: a
+    labelled dataset's masks/ (as ``phenocli stems-synth`` writes) or another tool's run.json are
+    never overwritten or removed."""
+    if (out / ".phenocli" / "stems_state.json").is_file():
+        return
+    for sub in ("masks", "overlays"):
+        d = out / sub
+        if d.is_dir() and any(d.iterdir()):
+            raise PhenoError(d, "holds files phenocli stems did not write (--out has no .phenocli/stems_state.json), "
+                                "which a run would overwrite or remove: give another --out")
+    for name in ("run.json", "stems.csv", "metrics.csv", "failures.csv"):
+        if (out / name).is_file():
+            raise PhenoError(out / name, "not written by phenocli stems (--out has no .phenocli/stems_state.json), "
+                                         "and a run would replace it: give another --out")
+
+
 def _remove_stale(out: Path, methods: list[str], several: bool, truth: bool, overlays: bool) -> None:
     """Remove what an earlier run wrote that this one does not: metrics without --truth, overlays
     without --overlays, per-method mask folders of methods not asked for now."""
@@ -203,6 +235,8 @@ def run_stems(input: Path, out: Path, methods: list[str], *, truth: Path | None 
     if truth is not None and not Path(truth).is_dir():
         raise PhenoError(truth, "is a file, not a folder of truth masks" if Path(truth).is_file()
                          else "truth folder does not exist")
+    if not 0 <= score_threshold <= 1:
+        raise PhenoError(None, f"--min-score must be between 0 and 1, got {score_threshold:g}")
     out = Path(out)
     check_out_folder(out)
     # OUT/masks/ is rewritten and cleared of other runs' folders: never over the user's own data
@@ -213,6 +247,7 @@ def run_stems(input: Path, out: Path, methods: list[str], *, truth: Path | None 
         f = Path(folder).resolve()
         if written == f or written in f.parents:
             raise PhenoError(out, f"--out's masks/ would overlap {what} ({folder}): give another --out")
+    _check_ours(out)
     truths = truth_index(Path(truth)) if truth is not None else {}
     if truth is not None and any(p.stem == "ALL" for p in images):
         raise PhenoError(next(p for p in images if p.stem == "ALL"), "an image named ALL would be taken for "
@@ -221,7 +256,7 @@ def run_stems(input: Path, out: Path, methods: list[str], *, truth: Path | None 
     paths = {k: _weights(maskrcnn if k == "maskrcnn" else cascade, k) for k in need}
     models = StemModels(score_threshold=score_threshold)
     for k, p in paths.items():
-        setattr(models, k, _load(p, score_threshold))
+        setattr(models, k, _load(p, score_threshold, k))
     dem_params = dem_params or DemParams()
     key = json.dumps({"phenocli": __version__, "methods": methods, "weights": {k: sha256_file(p) for k, p in paths.items()},
                       "dem": vars(dem_params), "score_threshold": score_threshold}, sort_keys=True, default=str)
