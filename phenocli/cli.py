@@ -423,7 +423,8 @@ def evaluate(run_dir: Path = typer.Argument(..., help="A phenocli output folder 
         typer.echo(f"{m.metric:<24} {m.value:>10.4g} {m.unit}")
     for note in metrics.attrs.get("notes", []):
         typer.echo(f"note: {note}")
-    typer.echo(f"wrote {(out or run_dir / 'evaluation')}/metrics.csv and charts")
+    written = metrics.attrs.get("written", ["metrics.csv"])
+    typer.echo(f"wrote {', '.join(written)} to {out or run_dir / 'evaluation'}")
 
 
 @app.command(context_settings={"allow_extra_args": True, "ignore_unknown_options": True, "help_option_names": []})

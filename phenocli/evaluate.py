@@ -46,7 +46,8 @@ def check_truth_coco(path: Path) -> dict:
     for i, a in enumerate(data["annotations"]):
         bbox = a.get("bbox") if isinstance(a, dict) else None
         if not (isinstance(bbox, list) and len(bbox) == 4 and all(isinstance(v, (int, float)) for v in bbox)):
-            raise PhenoError(path, f"annotations[{i}] has no bbox [x, y, width, height]")
+            got = "has no bbox" if bbox is None else f"has bbox {json.dumps(bbox)[:60]}, not"
+            raise PhenoError(path, f"annotations[{i}] {got} [x, y, width, height]")
         if not isinstance(a.get("image_id"), (int, str)) or a.get("image_id") not in ids:
             raise PhenoError(path, f"annotations[{i}] is on image_id {a.get('image_id')!r}, which images does not list")
         if "id" not in a:
@@ -112,7 +113,9 @@ def match_by_box(pred: pd.DataFrame, truth: pd.DataFrame, min_iou: float = 0.5) 
 
 
 def width_errors(stalks: pd.DataFrame, truth: pd.DataFrame, min_iou: float = 0.5) -> pd.DataFrame:
-    """Per stalk box matched to a true box: frame, status, width_mm, true_mm, error_mm (measured − true), mm;
+    """Per stalk box matched to a true box: frame, stalk_id (the run's, as in its stalks.csv),
+    truth_stalk_id and truth_ann_id (the truth annotation's stalk_id and id, where it has them), status,
+    width_mm, true_mm, error_mm (measured − true), mm;
     true_mm and error_mm are NaN for a true box without ``diameter_mm`` (a stalk not measured by hand).
 
     Boxes with a width (status ok) are matched first, so a box left unmeasured on the same stalk (a
@@ -128,12 +131,13 @@ def width_errors(stalks: pd.DataFrame, truth: pd.DataFrame, min_iou: float = 0.5
         s, t = stalks.loc[pr.pred_index], truth.loc[pr.truth_index]
         true_mm = t.get("diameter_mm")      # labels without calipers' widths: NaN, no error
         true_mm = math.nan if true_mm is None or pd.isna(true_mm) else float(true_mm)
-        rows.append({"frame": s["frame"], "stalk_id": t.get("stalk_id"), "status": s["status"],
+        rows.append({"frame": s["frame"], "stalk_id": s.get("stalk_id"), "truth_stalk_id": t.get("stalk_id"),
+                     "truth_ann_id": t.get("ann_id"), "status": s["status"],
                      "width_mm": s["width_mm"], "true_mm": true_mm,
                      "error_mm": s["width_mm"] - true_mm, "width_mm_paper": s["width_mm_paper"],
                      "x_m": s["x_m"]})
-    return pd.DataFrame(rows, columns=["frame", "stalk_id", "status", "width_mm", "true_mm", "error_mm",
-                                       "width_mm_paper", "x_m"])
+    return pd.DataFrame(rows, columns=["frame", "stalk_id", "truth_stalk_id", "truth_ann_id", "status", "width_mm",
+                                       "true_mm", "error_mm", "width_mm_paper", "x_m"])
 
 
 def width_summary(errors: pd.DataFrame) -> dict:
@@ -270,8 +274,12 @@ def evaluate_run(run_dir: Path, truth_coco: Path, row_csv: Path | None, out: Pat
 
     run_dir, out = Path(run_dir), Path(out)
     stalks_path = run_dir / "stalks.csv"
+    if not run_dir.is_dir():
+        raise PhenoError(run_dir, "run folder does not exist" if not run_dir.exists() else "is a file, not a run folder")
     if not (run_dir / "detections.json").exists() and not stalks_path.exists():
-        raise PhenoError(run_dir, "not a phenocli run folder: no detections.json or stalks.csv")
+        what = (" (it is a `phenocli stems` run: score stems with `phenocli stems --truth`)"
+                if (run_dir / "stems.csv").exists() else "")
+        raise PhenoError(run_dir, f"not a phenocli run folder: no detections.json or stalks.csv{what}")
     # every input checked, and every figure made, before anything in OUT is removed or written
     data = check_truth_coco(truth_coco)
     truth_row = read_truth_row(row_csv) if row_csv is not None else None
@@ -376,4 +384,5 @@ def evaluate_run(run_dir: Path, truth_coco: Path, row_csv: Path | None, out: Pat
     atomic_write_csv(metrics, out / "metrics.csv")
     atomic_write_json(record, out / "evaluation.json")
     metrics.attrs["notes"] = notes
+    metrics.attrs["written"] = ["metrics.csv", *files, "evaluation.json"]
     return metrics

@@ -100,11 +100,13 @@ def test_a_measured_box_keeps_its_true_stalk_against_an_unmeasured_one():
     from phenocli.evaluate import width_errors
     truth = pd.DataFrame({"frame": ["f"], "ann_id": [1], "x1": [0.0], "y1": [0.0], "x2": [10.0], "y2": [100.0],
                           "diameter_mm": [12.0], "stalk_id": [7]})
-    stalks = pd.DataFrame({"frame": ["f", "f"], "status": ["shared_axis", "ok"],
+    stalks = pd.DataFrame({"frame": ["f", "f"], "stalk_id": [0, 1], "status": ["shared_axis", "ok"],
                            "x1": [0.0, 0.0], "y1": [0.0, 0.0], "x2": [10.0, 8.0], "y2": [100.0, 100.0],  # IoU 1.0, 0.8
                            "width_mm": [math.nan, 13.0], "width_mm_paper": [math.nan, 13.5], "x_m": [0.1, 0.1]})
     errs = width_errors(stalks, truth)
     assert list(errs["status"]) == ["ok"] and errs["error_mm"].tolist() == [pytest.approx(1.0)]
+    # the run's own stalk id (its stalks.csv row), and the truth's beside it
+    assert errs.iloc[0][["stalk_id", "truth_stalk_id", "truth_ann_id"]].tolist() == [1, 7, 1]
 
 
 def test_evaluate_with_a_truth_file_without_annotations(tmp_path):
@@ -129,6 +131,8 @@ def test_evaluate_with_a_truth_file_without_annotations(tmp_path):
     ('{"images": []}', None, "needs lists 'images' and 'annotations'"),
     ('{"images": [{"id": 1, "file_name": "f0.png"}], "annotations": []}', None, "images[0] has no width, height"),
     ('{"images": [], "annotations": [{"id": 1, "image_id": 3, "bbox": [0, 0, 1, 1]}]}', None, "image_id 3"),
+    ('{"images": [], "annotations": [{"id": 1, "image_id": 3, "bbox": "abc"}]}', None,
+     'annotations[0] has bbox "abc", not [x, y, width, height]'),
     ("good", "a,b\n1,2\n", "has no position_m column"),
     ("good", "position_m\n0.1\nx\n", "position_m is not a number on line 3"),
 ])
@@ -291,3 +295,29 @@ def test_frames_named_like_missing_values_stay_names(tmp_path):
     t = _read_names_csv(tmp_path / "frames.csv", "frame")
     assert list(t["frame"]) == ["NA", "null", "nan"]
     assert math.isnan(t["position_m"][1]) and math.isnan(t["n_stalks"][2]) and t["n_stalks"][0] == 3
+
+
+def test_evaluate_names_a_missing_run_folder_and_a_stems_run_and_says_what_it_wrote(tmp_path):
+    from typer.testing import CliRunner
+
+    from constructed import write_input_folder
+    from phenocli.cli import app
+    coco = write_input_folder(tmp_path / "in")
+    r = CliRunner().invoke(app, ["evaluate", str(tmp_path / "nope"), "--truth", str(coco)])
+    assert r.exit_code == 2 and r.output == f"phenocli: {tmp_path / 'nope'}: run folder does not exist\n"
+    (tmp_path / "st").mkdir()
+    (tmp_path / "st" / "stems.csv").write_text("frame\n")
+    r = CliRunner().invoke(app, ["evaluate", str(tmp_path / "st"), "--truth", str(coco)])
+    assert r.exit_code == 2 and "it is a `phenocli stems` run: score stems with `phenocli stems --truth`" in r.output
+    r = CliRunner().invoke(app, ["width", str(tmp_path / "in"), "-d", str(coco), "-o", str(tmp_path / "out"), "-q"])
+    assert r.exit_code == 0, r.output
+    nodiam = json.loads(coco.read_text())
+    for a in nodiam["annotations"]:
+        a.pop("diameter_mm", None)
+    (tmp_path / "nodiam.json").write_text(json.dumps(nodiam))
+    r = CliRunner().invoke(app, ["evaluate", str(tmp_path / "out"), "--truth", str(tmp_path / "nodiam.json"),
+                                 "--out", str(tmp_path / "ev")])
+    assert r.exit_code == 0, r.output
+    said = r.output.strip().splitlines()[-1]
+    assert said == f"wrote metrics.csv, width_errors.csv, evaluation.json to {tmp_path / 'ev'}"
+    assert sorted(p.name for p in (tmp_path / "ev").iterdir()) == ["evaluation.json", "metrics.csv", "width_errors.csv"]
