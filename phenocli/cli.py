@@ -96,7 +96,7 @@ def _run(pipeline_ref: str, input: Path, out: Path, calib, detections, sets, for
     except PhenoError as exc:
         _fatal(exc)
     failed: list[tuple[str, str, str]] = []
-    worst = 0
+    worst = processed = 0
     for r in runs:
         if r.frames is None:
             failed.append((str(r.bag), "extract", r.problem or "no frames"))
@@ -105,7 +105,8 @@ def _run(pipeline_ref: str, input: Path, out: Path, calib, detections, sets, for
             failed.append((str(r.bag), "extract", r.warning))
             worst = max(worst, EXIT_FAILED_FRAMES)
         try:
-            code = _run_folder(pipeline, r.frames, r.out, None, detections, force, dry_run, overlays, quiet, exit=False)
+            code = _run_folder(pipeline, r.frames, r.out, None, detections, force, dry_run, overlays, quiet, exit=False,
+                               source_problems=[(str(r.bag), r.damage)] if r.damage else [])
         except PhenoError as exc:
             if single:
                 _fatal(exc)
@@ -113,23 +114,24 @@ def _run(pipeline_ref: str, input: Path, out: Path, calib, detections, sets, for
             typer.echo(f"phenocli: {exc} (skipped)", err=True)
             continue
         worst = max(worst, code)
+        processed += 1
     if not single:
         path = write_batch_failures(out, failed)
-        done = sum(r.frames is not None for r in runs)
-        typer.echo(f"{done} of {len(runs)} bag(s) processed → {out}")
+        typer.echo(f"{processed} of {len(runs)} bag(s) processed → {out}")
         if path is not None:
             typer.echo(f"  {len(failed)} problem(s) recorded in {path}", err=True)
-            worst = max(worst, EXIT_FAILED_FRAMES)
+            # no bag run at all is bad input, as it is for one bag; some run: the batch went on
+            worst = max(worst, EXIT_FAILED_FRAMES if processed else EXIT_BAD_INPUT)
     if worst:
         raise typer.Exit(worst)
 
 
 def _run_folder(pipeline, input: Path, out: Path, calib, detections, force, dry_run, overlays, quiet,
-                exit: bool = True) -> int:
+                exit: bool = True, source_problems: list[tuple[str, str]] | None = None) -> int:
     """Run ``pipeline`` on one frame folder and print what it did; return (or exit with) its exit code."""
     from .runner import RunOptions, run_pipeline
     opts = RunOptions(input=input, out=out, calib=calib, detections=detections, force=force,
-                      overlays=overlays, dry_run=dry_run, progress=not quiet)
+                      overlays=overlays, dry_run=dry_run, progress=not quiet, source_problems=source_problems or [])
     if exit:
         try:
             result = run_pipeline(pipeline, opts)

@@ -49,6 +49,9 @@ class RunOptions:
     overlays: bool = False
     dry_run: bool = False
     progress: bool = True
+    # (file, problem) found before the run on what it reads (a bag's damage): recorded in
+    # failures.csv (stage "extract") and run.json's warnings, and the exit code says so
+    source_problems: list[tuple[str, str]] = field(default_factory=list)
 
 
 @dataclass
@@ -201,6 +204,8 @@ class Run:
             "count": self.calib.sha256,
         })
         self.result = RunResult(frames=len(self.disc.frames))
+        for file, problem in opts.source_problems:     # printed already, where they were found
+            self.warnings.append(f"{file}: {problem}")
 
     def _images_seen(self) -> str:
         """What the networks see: 'as-is' (images used as they are, by a rectified calibration or by
@@ -576,7 +581,8 @@ class Run:
             (self.out / "detections.json").unlink(missing_ok=True)
         fail = pd.DataFrame(self.result.failures + [
             {"frame": s.name, "stage": "input", "file": str(s.path), "problem": s.reason} for s in self.disc.skipped
-        ], columns=FAILURE_COLUMNS)
+        ] + [{"frame": "", "stage": "extract", "file": f, "problem": p} for f, p in self.opts.source_problems],
+            columns=FAILURE_COLUMNS)
         atomic_write_csv(fail, self.out / "failures.csv")
         listing = [p for f in frames for p in (f.left, f.right, f.disparity, f.depth) if p is not None]
         # paths as absolute ones: a cron job's working folder is not recorded, and provenance must
@@ -606,8 +612,9 @@ class Run:
                                                 "settings", "params": list(self.reused_disparity.values())}
         prov["result"] = {"frames": self.result.frames, "processed": self.result.done,
                           "already_done": self.result.skipped_done, "failed": len(self.result.failures),
-                          "skipped_inputs": len(self.disc.skipped), "warnings": self.warnings}
-        self.result.skipped_inputs = len(self.disc.skipped)
+                          "skipped_inputs": len(self.disc.skipped) + len(self.opts.source_problems),
+                          "warnings": self.warnings}
+        self.result.skipped_inputs = len(self.disc.skipped) + len(self.opts.source_problems)
         atomic_write_json(prov, self.out / "run.json")
         return self.result
 

@@ -471,9 +471,40 @@ def test_damage_in_a_batch_is_recorded_and_a_clean_rerun_clears_it(tmp_path):
     assert r.exit_code == 1
     bad = pd.read_csv(tmp_path / "out" / "failures.csv")
     assert bad["source"].tolist() == [str(cut)] and "cut short" in bad["problem"][0]
+    # the bag's own run folder records it too
+    own = pd.read_csv(tmp_path / "out" / "cut" / "failures.csv", keep_default_na=False)
+    assert own[["stage", "file"]].values.tolist() == [["extract", str(cut)]] and "cut short" in own["problem"][0]
     cut.unlink()
     r = CliRunner().invoke(app, ["disparity", str(drives), "--out", str(tmp_path / "out"), "-q"])
     assert r.exit_code == 0 and not (tmp_path / "out" / "failures.csv").exists()
+
+
+def test_one_damaged_bag_is_recorded_in_its_failures_and_run_json(tmp_path):
+    p, fr = _ros1_bag(tmp_path)
+    cut = tmp_path / "cut.bag"
+    cut.write_bytes(p.read_bytes()[: int(p.stat().st_size * 0.6)])
+    out = tmp_path / "out"
+    r = CliRunner().invoke(app, ["disparity", str(cut), "--out", str(out), "-q"])
+    assert r.exit_code == 1, r.output
+    bad = pd.read_csv(out / "failures.csv", keep_default_na=False)
+    assert bad[["frame", "stage", "file"]].values.tolist() == [["", "extract", str(cut)]]
+    assert bad["problem"][0].startswith("damaged or cut short at byte")
+    assert bad["problem"][0].endswith("frame(s) extracted were processed")
+    run = json.loads((out / "run.json").read_text())
+    assert run["result"]["skipped_inputs"] == 1
+    assert any(w.startswith(f"{cut}: damaged or cut short") for w in run["result"]["warnings"])
+    assert len(list((out / "disparity").glob("*.npy"))) >= 1
+
+
+def test_a_folder_of_bags_none_of_which_runs_is_bad_input(tmp_path):
+    drives = tmp_path / "drives"
+    drives.mkdir()
+    for name in ("a.bag", "b.bag"):
+        _write(drives / name, "ros1", [("/cam/left/camera_info", "info", cameras()[0], T0)])   # no images
+    r = CliRunner().invoke(app, ["disparity", str(drives), "--out", str(tmp_path / "out"), "-q"])
+    assert r.exit_code == 2, r.output
+    assert "0 of 2 bag(s) processed" in r.output
+    assert len(pd.read_csv(tmp_path / "out" / "failures.csv")) == 2
 
 
 def test_out_keeps_only_this_runs_frames_and_refuses_another_bag(tmp_path):

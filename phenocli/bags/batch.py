@@ -51,6 +51,7 @@ class BagRun:
     extraction: ExtractResult | None
     problem: str | None = None       # why nothing could be run on it
     warning: str | None = None       # damage or undecodable frames: the rest was extracted
+    damage: str | None = None        # the warning without the bag's name, for the run's failures.csv
 
 
 def run_names(bags: list[Path]) -> list[str]:
@@ -84,14 +85,15 @@ def prepare_bags(bags: list[Path], out: Path, opts: ExtractOptions, single: bool
             continue
         for note in res.notes:
             log(f"  note: {note}")
-        warning = None
+        warning = damage = None
         if res.damage or res.failures:
             parts = ([res.damage] if res.damage else []) + \
                     ([f"{len(res.failures)} frame(s) not decoded (see {run_out / 'frames' / 'failures.csv'})"]
                      if res.failures else [])
-            warning = f"{bag}: {'; '.join(parts)}; the {res.frames} frame(s) extracted were processed"
+            damage = f"{'; '.join(parts)}; the {res.frames} frame(s) extracted were processed"
+            warning = f"{bag}: {damage}"
             log(f"phenocli: {warning}")
-        runs.append(BagRun(bag, run_out, run_out / "frames", res, None, warning))
+        runs.append(BagRun(bag, run_out, run_out / "frames", res, None, warning, damage))
     return runs
 
 
