@@ -482,12 +482,20 @@ def exit_on_sigterm() -> None:
     signal.signal(signal.SIGTERM, stop)
 
 
+STOPPED = {130: "Ctrl-C (SIGINT)", 143: "SIGTERM"}   # exit status -> what stopped the run
+
+
 def main_entry() -> None:
     """The console script: unexpected errors become one line (PHENOCLI_DEBUG=1 shows the traceback)."""
     import os
     exit_on_sigterm()
     try:
         app()
+    except SystemExit as stop:
+        if stop.code in STOPPED:    # a cron log must show that the run was cut short, not finished
+            typer.echo(f"phenocli: stopped by {STOPPED[stop.code]}: what was finished is kept, and a rerun "
+                       "goes on from there", err=True)
+        raise
     except Exception as exc:  # a bug or an unforeseen input: still one line, and a distinct exit code
         if os.environ.get("PHENOCLI_DEBUG"):
             raise

@@ -124,7 +124,7 @@ def test_a_stopped_run_keeps_the_frames_it_finished(folder, monkeypatch):
     assert saves.count("state.json") == 1      # once for the run, not once a frame
 
 
-def test_a_sigterm_stops_a_run_as_ctrl_c_does(folder, monkeypatch):
+def test_a_sigterm_stops_a_run_as_ctrl_c_does(folder, monkeypatch, capsys):
     import os
     import signal
 
@@ -150,6 +150,23 @@ def test_a_sigterm_stops_a_run_as_ctrl_c_does(folder, monkeypatch):
     finally:
         signal.signal(signal.SIGTERM, before)
     assert stopped.value.code == 143
+    monkeypatch.setattr(runner.Run, "_width", real)
+    # the console script says so on stderr, for Ctrl-C too
+    import sys
+
+    from phenocli import cli
+    for raised, said in ((SystemExit(143), "SIGTERM"), (KeyboardInterrupt(), "Ctrl-C (SIGINT)")):
+        monkeypatch.setattr(runner.Run, "_width", lambda *a, exc=raised: (_ for _ in ()).throw(exc))
+        monkeypatch.setattr(sys, "argv", ["phenocli", "width", str(inp), "-d", str(coco), "-o", str(out), "-q",
+                                          "--force"])
+        try:
+            with pytest.raises(SystemExit) as stopped:
+                cli.main_entry()
+        finally:
+            signal.signal(signal.SIGTERM, before)
+        assert stopped.value.code == {"SIGTERM": 143}.get(said, 130)
+        assert capsys.readouterr().err.endswith(f"phenocli: stopped by {said}: what was finished is kept, and a "
+                                                "rerun goes on from there\n")
     monkeypatch.setattr(runner.Run, "_width", real)
     r = invoke("width", inp, "-d", coco, "-o", out, "-q")
     assert r.exit_code == 0 and "2 frame(s) processed, 1 already done" in r.output
