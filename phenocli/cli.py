@@ -298,11 +298,14 @@ def topics(bag: Path = typer.Argument(..., help="A ROS bag: .bag, .bag.active, .
     if rows:
         wt = max(len(r["topic"]) for r in rows)
         wy = max(len(r["type"]) for r in rows)
-        typer.echo(f"  {'topic':<{wt}}  {'type':<{wy}}  {'messages':>8}  {'rate_hz':>8}  use")
+        # from the index alone: messages over the whole bag's span (a topic recorded for part of
+        # the bag reads slower than it ran), so that listing a large bag reads none of it
+        typer.echo(f"  {'topic':<{wt}}  {'type':<{wy}}  {'messages':>8}  {'mean_hz':>8}  use")
         for r in rows:
             n = "?" if r["messages"] is None else str(r["messages"])
             hz = "-" if r["rate_hz"] is None else f"{r['rate_hz']:.2f}"
             typer.echo(f"  {r['topic']:<{wt}}  {r['type']:<{wy}}  {n:>8}  {hz:>8}  {r['use']}")
+        typer.echo(f"  mean_hz: messages over the bag's {span:.1f} s")
     if stereo is None:
         typer.echo("  no stereo pair found from the topic names: name one with --left/--right")
 

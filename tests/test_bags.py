@@ -171,6 +171,10 @@ def test_windows_sampling_and_rerun(tmp_path):
     assert extract(p, tmp_path / "c", ExtractOptions(min_travel_m=0.25)).frames == 4   # 0, .3, .6, .9 m
     again = extract(p, tmp_path / "a", ExtractOptions(every=3))
     assert (again.written, again.existing) == (0, 4)
+    # a window that starts after the bag ends is named as such, before any folder is made
+    with pytest.raises(PhenoError, match=r"--start 100 s is at or after the end of the bag, which spans 9 s"):
+        extract(p, tmp_path / "late", ExtractOptions(start_s=100.0))
+    assert not (tmp_path / "late").exists()
 
 
 def test_a_corrupt_image_is_recorded_and_skipped(tmp_path):
