@@ -82,6 +82,14 @@ def test_dem_run_writes_masks_regions_and_metrics_that_match_the_truth(folder, t
     assert set(stems["frame"]) == {"img0", "img1", "img2"} and (stems["kind"] == "main").all()
     over = cv2.imread(str(out / "overlays" / "img0.png"))
     assert (over[read_mask(out / "masks" / "img0.png")] == (0, 0, 255)).all()
+    # provenance: the truth scored against, as the images, by path and listing
+    import json
+
+    from phenocli.reports import sha256_listing
+    run = json.loads((out / "run.json").read_text())
+    assert run["truth"] == str((folder / "truth").resolve())
+    assert run["truth_listing_sha256"] == sha256_listing(sorted((folder / "truth").glob("*.png")), folder / "truth")
+    assert run["images_listing_sha256"] == sha256_listing(sorted((folder / "images").glob("*.png")), folder / "images")
 
 
 def test_hybrid_is_cascade_or_maskrcnn_and_cascade_stays_inside_dem(folder, tmp_path, tiny_weights):
@@ -462,3 +470,32 @@ def test_stems_synth_into_a_file_is_one_line(tmp_path):
     (tmp_path / "afile").write_text("")
     r = CliRunner().invoke(app, ["stems-synth", str(tmp_path / "afile"), "--count", "1"])
     assert r.exit_code == 2 and r.output == f"phenocli: {tmp_path / 'afile'}: exists and is not a folder\n"
+
+
+def test_a_rerun_redoes_only_the_methods_whose_settings_changed(folder, tmp_path, tiny_weights):
+    out = tmp_path / "out"
+    runner = CliRunner()
+    base = ["stems", str(folder / "images"), "--out", str(out), "-q", "--maskrcnn", str(tiny_weights),
+            "--min-score", "0.0"]
+    r = runner.invoke(app, base + ["--method", "dem,maskrcnn"])
+    assert r.exit_code == 0 and "0 reused" in r.output, r.output
+    net = {i: (out / "masks" / "maskrcnn" / f"img{i}.png").read_bytes() for i in range(3)}
+    dem = {i: (out / "masks" / "dem" / f"img{i}.png").read_bytes() for i in range(3)}
+    # one of the two methods: its masks taken as they are, to the top level; the method folders go
+    r = runner.invoke(app, base + ["--method", "maskrcnn"])
+    assert r.exit_code == 0 and "3 reused" in r.output, r.output
+    assert {i: (out / "masks" / f"img{i}.png").read_bytes() for i in range(3)} == net
+    assert not (out / "masks" / "maskrcnn").exists() and not (out / "masks" / "dem").exists()
+    # a DEM parameter does not touch the Mask R-CNN's masks
+    r = runner.invoke(app, base + ["--method", "maskrcnn", "--dem-param", "t_y=30"])
+    assert r.exit_code == 0 and "3 reused" in r.output
+    # nor a score threshold DEM's; DEM's own parameter redoes DEM
+    r = runner.invoke(app, base[:-2] + ["--method", "dem", "--min-score", "0.7"])
+    assert r.exit_code == 0 and "0 reused" in r.output                # dem's masks were gone with masks/dem/
+    assert {i: (out / "masks" / f"img{i}.png").read_bytes() for i in range(3)} == dem
+    r = runner.invoke(app, base[:-2] + ["--method", "dem", "--min-score", "0.9"])
+    assert r.exit_code == 0 and "3 reused" in r.output
+    r = runner.invoke(app, base[:-2] + ["--method", "dem", "--dem-param", "t_y=5"])
+    assert r.exit_code == 0 and "0 reused" in r.output and not read_mask(out / "masks" / "img0.png").any()
+    run = __import__("json").loads((out / "run.json").read_text())
+    assert run["images_listing_sha256"] and run["truth"] is None

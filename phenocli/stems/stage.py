@@ -12,7 +12,8 @@ writes, atomically:
 * with ``overlays``: ``OUT/overlays/NAME.png``, stems painted red;
 * ``OUT/failures.csv`` (frame, problem) for images that could not be read; ``OUT/run.json``.
 
-A rerun with the same methods, weights and parameters reuses the masks already written.
+A rerun reuses each method's masks while what that method depends on (:func:`_method_keys`) and
+the image file are unchanged.
 """
 
 from __future__ import annotations
@@ -33,7 +34,7 @@ from ..errors import PhenoError
 from ..imagefiles import read_image, read_raw
 from ..inputs import IMAGE_EXTS
 from ..metrics import pixel_counts, precision_recall_f1
-from ..reports import atomic_write_csv, atomic_write_json, sha256_file
+from ..reports import atomic_write_csv, atomic_write_json, sha256_file, sha256_listing
 from ..runner import STATE_SAVE_S
 from .methods import METHODS, StemModels, needed_models, overlay, recognise_stems, stem_regions
 
@@ -193,34 +194,84 @@ def _check_ours(out: Path) -> None:
                                          "and a run would replace it: give another --out")
 
 
-def _remove_stale(out: Path, methods: list[str], several: bool, truth: bool, overlays: bool) -> None:
+def _method_keys(methods: list[str], weights_sha: dict[str, str], dem_params, score_threshold: float) -> dict[str, str]:
+    """{method: what its masks depend on}: DEM's parameters for dem, the network's weights and the
+    score threshold for maskrcnn, both for cascade, everything for hybrid. A rerun redoes a method
+    only when its own key changes: new DEM parameters keep the Mask R-CNN's masks."""
+    dem = vars(dem_params)
+    net = {"maskrcnn": weights_sha.get("maskrcnn"), "score_threshold": score_threshold}
+    cas = {"cascade": weights_sha.get("cascade"), "score_threshold": score_threshold}
+    parts = {"dem": {"dem": dem}, "maskrcnn": net, "cascade": {"dem": dem, **cas},
+             "hybrid": {"dem": dem, **net, **cas}}
+    return {m: json.dumps({"phenocli": __version__, "method": m, **parts[m]}, sort_keys=True, default=str)
+            for m in methods}
+
+
+def _targets(name: str, methods: list[str]) -> dict[str, str]:
+    """{mask file relative to OUT: method} an image's masks go to: masks/NAME.png the first method's,
+    and with several methods masks/METHOD/NAME.png each."""
+    out = {f"masks/{name}.png": methods[0]}
+    if len(methods) > 1:
+        out.update({f"masks/{m}/{name}.png": m for m in methods})
+    return out
+
+
+def _listing(paths: list[Path], root: Path) -> str | None:
+    """sha256_listing of the files still there (name, size and mtime: what a rerun keys on)."""
+    return sha256_listing([p for p in paths if p.is_file()], root)
+
+
+def _signature(path: Path) -> str:
+    st = path.stat()
+    return f"{st.st_size}:{st.st_mtime_ns}"
+
+
+def _remove_stale_reports(out: Path, truth: bool, overlays: bool) -> None:
     """Remove what an earlier run wrote that this one does not: metrics without --truth, overlays
-    without --overlays, per-method mask folders of methods not asked for now."""
+    without --overlays."""
     import shutil
     if not truth and (out / "metrics.csv").exists():
         (out / "metrics.csv").unlink()
     if not overlays and (out / "overlays").is_dir():
         shutil.rmtree(out / "overlays")
+
+
+def _remove_stale_mask_folders(out: Path, methods: list[str]) -> None:
+    """Remove the per-method mask folders of methods not asked for now (all of them for one
+    method). Done after the run, which may take their masks as they are."""
+    import shutil
     masks = out / "masks"
     if masks.is_dir():
         for d in masks.iterdir():
-            if d.is_dir() and (not several or d.name not in methods):
+            if d.is_dir() and (len(methods) == 1 or d.name not in methods):
                 shutil.rmtree(d)
 
 
-def _forget(out: Path, name: str, state: dict) -> None:
-    """Remove an image's masks and overlay of an earlier run, and its done mark."""
-    state["done"].pop(name, None)
+def _forget(out: Path, name: str, files: dict) -> None:
+    """Remove an image's masks and overlay of an earlier run, and their records."""
+    for rel in [r for r, e in files.items() if e[0] == name]:
+        files.pop(rel)
     for f in [out / "masks" / f"{name}.png", out / "overlays" / f"{name}.png",
               *(out / "masks").glob(f"*/{name}.png")]:
         f.unlink(missing_ok=True)
 
 
-def _remove_unlisted(out: Path, names: set[str], state: dict) -> None:
+def _remove_unlisted(out: Path, names: set[str], files: dict) -> None:
     """Forget the images an earlier run into ``out`` saw that the input no longer holds."""
-    seen = set(state["done"]) | {p.stem for p in (out / "masks").glob("*.png")}
+    seen = {e[0] for e in files.values()} | {p.stem for p in (out / "masks").glob("*.png")}
     for name in sorted(seen - names):
-        _forget(out, name, state)
+        _forget(out, name, files)
+
+
+def _reusable(out: Path, files: dict, name: str, method: str, key: str, sig: str, prefer: str) -> np.ndarray | None:
+    """The mask an earlier run wrote for this image, method, key and image file (``prefer``, the
+    file it goes to, first), or None."""
+    found = [r for r, e in files.items() if e == [name, method, key, sig]]
+    for rel in sorted(found, key=lambda r: r != prefer):
+        m = cv2.imread(str(out / rel), cv2.IMREAD_GRAYSCALE)
+        if m is not None:
+            return m > 127
+    return None
 
 
 def run_stems(input: Path, out: Path, methods: list[str], *, truth: Path | None = None, overlays: bool = False,
@@ -258,21 +309,33 @@ def run_stems(input: Path, out: Path, methods: list[str], *, truth: Path | None 
     for k, p in paths.items():
         setattr(models, k, _load(p, score_threshold, k))
     dem_params = dem_params or DemParams()
-    key = json.dumps({"phenocli": __version__, "methods": methods, "weights": {k: sha256_file(p) for k, p in paths.items()},
-                      "dem": vars(dem_params), "score_threshold": score_threshold}, sort_keys=True, default=str)
+    weights_sha = {k: sha256_file(p) for k, p in paths.items()}
+    keys = _method_keys(methods, weights_sha, dem_params, score_threshold)
+    key = json.dumps({"methods": methods, "keys": keys}, sort_keys=True)
     state_path = out / ".phenocli" / "stems_state.json"
     state = json.loads(state_path.read_text()) if state_path.is_file() and not force else {}
+    # files: {mask file relative to OUT: [image name, method, method key, image signature]}, for
+    # every mask file whose content is known; a file not listed is redone
+    files = {r: e for r, e in (state.get("files") or {}).items() if isinstance(e, list) and len(e) == 4}
     if state.get("key") != key:
-        state = {"key": key, "done": {}}
         # the reports describe the earlier settings: gone before the first mask of these is written
         for name in ("run.json", "stems.csv", "metrics.csv"):
             (out / name).unlink(missing_ok=True)
-    # the key is on disk before any mask of this run is, and each image is marked done only after
-    # its masks are: a run killed half-way can never pass another run's masks off as its own
+    sigs = {}
+    for path in images:
+        try:
+            sigs[path.stem] = _signature(path)
+        except OSError:
+            sigs[path.stem] = "missing"
+    # a file this run will write with other content loses its record first, and the records are on
+    # disk before any mask is written: a run killed half-way never passes a mask off as another's
+    wanted = {rel: [p.stem, m, keys[m], sigs[p.stem]] for p in images for rel, m in _targets(p.stem, methods).items()}
+    files = {r: e for r, e in files.items() if r not in wanted or wanted[r] == e}
+    state = {"key": key, "files": files}
     atomic_write_json(state, state_path)
     several = len(methods) > 1
-    _remove_stale(out, methods, several, truth is not None, overlays)
-    _remove_unlisted(out, {p.stem for p in images}, state)
+    _remove_stale_reports(out, truth is not None, overlays)
+    _remove_unlisted(out, {p.stem for p in images}, files)
     res = StemsResult()
     rows, metric_rows = [], []
     pooled = {m: [0, 0, 0] for m in methods}
@@ -285,26 +348,26 @@ def run_stems(input: Path, out: Path, methods: list[str], *, truth: Path | None 
                 image = read_image(path)
             except PhenoError as exc:
                 res.failures.append((name, str(exc)))
-                _forget(out, name, state)       # its masks from an earlier run are not this image's
+                _forget(out, name, files)       # its masks from an earlier run are not this image's
                 continue
-            sig = f"{path.stat().st_size}:{path.stat().st_mtime_ns}"
-            targets = {m: out / "masks" / (f"{m}/{name}.png" if several else f"{name}.png") for m in methods}
-            masks = None
-            if several:
-                targets["_first"] = out / "masks" / f"{name}.png"   # the first method's, also written at the top
-            if state["done"].get(name) == sig and all(t.is_file() for t in targets.values()):
-                masks = {m: cv2.imread(str(t), cv2.IMREAD_GRAYSCALE) for m, t in targets.items() if m in methods}
-                if all(v is not None for v in masks.values()):
-                    masks = {m: v > 127 for m, v in masks.items()}
-                    res.reused += 1
-                else:
-                    masks = None
-            if masks is None:
-                masks = recognise_stems(image, methods, models, dem_params)
-                for m, t in targets.items():
-                    atomic_write_bytes(t, _png(masks[methods[0] if m == "_first" else m]))
-                state["done"][name] = sig
-                save.maybe()
+            sig = sigs[name]
+            targets = _targets(name, methods)
+            masks = {}
+            for m in methods:
+                prefer = f"masks/{m}/{name}.png" if several else f"masks/{name}.png"
+                found = _reusable(out, files, name, m, keys[m], sig, prefer)
+                if found is not None:
+                    masks[m] = found
+            missing = [m for m in methods if m not in masks]
+            if missing:
+                masks.update(recognise_stems(image, missing, models, dem_params))
+            else:
+                res.reused += 1
+            for rel, m in targets.items():
+                if files.get(rel) != wanted[rel] or not (out / rel).is_file():
+                    atomic_write_bytes(out / rel, _png(masks[m]))
+                    files[rel] = wanted[rel]
+            save.maybe()
             res.images += 1
             for m in methods:
                 for r in stem_regions(masks[m]):
@@ -329,6 +392,13 @@ def run_stems(input: Path, out: Path, methods: list[str], *, truth: Path | None 
                     pooled[m] = [pooled[m][0] + tp, pooled[m][1] + fp, pooled[m][2] + fn]
     finally:
         save.now()
+    # masks an earlier run wrote that this one does not (another method's folder, a layout of one
+    # method where there were several): kept as sources until here
+    for rel in [r for r in files if r not in wanted]:
+        files.pop(rel)
+        (out / rel).unlink(missing_ok=True)
+    _remove_stale_mask_folders(out, methods)
+    atomic_write_json(state, state_path)
     cols = ["frame", "method", "stem_id", "area_px", "x1", "y1", "x2", "y2", "length_px", "width_px", "ratio", "kind"]
     atomic_write_csv(pd.DataFrame(rows, columns=cols), out / "stems.csv")
     res.outputs.append(out / "stems.csv")
@@ -348,10 +418,13 @@ def run_stems(input: Path, out: Path, methods: list[str], *, truth: Path | None 
     elif (out / "failures.csv").exists():
         (out / "failures.csv").unlink()
     atomic_write_json({"phenocli_version": __version__, "command": command, "input": str(Path(input).resolve()),
-                       "methods": methods, "weights": {k: {"path": str(p), "sha256": sha256_file(p)}
+                       "methods": methods, "weights": {k: {"path": str(Path(p).resolve()), "sha256": weights_sha[k]}
                                                        for k, p in paths.items()},
                        "dem_params": vars(dem_params), "score_threshold": score_threshold,
-                       "truth": str(truth) if truth else None, "images": res.images, "reused": res.reused,
+                       "images_listing_sha256": _listing(images, Path(input)),
+                       "truth": str(Path(truth).resolve()) if truth else None,
+                       "truth_listing_sha256": _listing(list(truths.values()), Path(truth)) if truth else None,
+                       "images": res.images, "reused": res.reused,
                        "failures": len(res.failures), "finished": time.strftime("%Y-%m-%dT%H:%M:%S")},
                       out / "run.json")
     return res
