@@ -499,3 +499,24 @@ def test_a_rerun_redoes_only_the_methods_whose_settings_changed(folder, tmp_path
     assert r.exit_code == 0 and "0 reused" in r.output and not read_mask(out / "masks" / "img0.png").any()
     run = __import__("json").loads((out / "run.json").read_text())
     assert run["images_listing_sha256"] and run["truth"] is None
+
+
+def test_a_main_stem_joined_by_its_laterals_is_reported_as_main_with_a_stems_width():
+    mask = np.zeros((300, 300), np.uint8)
+    cv2.rectangle(mask, (140, 10), (151, 289), 1, -1)                 # a 12 px main stem, 280 px tall
+    cv2.line(mask, (150, 120), (250, 62), 1, 9)                        # a lateral at 60° from vertical
+    cv2.line(mask, (141, 200), (60, 160), 1, 9)                        # and one to the other side
+    joined = stem_regions(mask.astype(bool))
+    main = [r for r in joined if r["kind"] == "main"]
+    assert len(main) == 1
+    assert main[0]["width_px"] == pytest.approx(12, abs=1.5) and main[0]["length_px"] == pytest.approx(280, abs=4)
+    assert (main[0]["x1"], main[0]["y1"], main[0]["x2"], main[0]["y2"]) == (140, 10, 152, 290)
+    laterals = [r for r in joined if r["kind"] == "lateral"]
+    assert len(laterals) == 2 and all(r["ratio"] > 4 for r in laterals)
+    # every pixel is reported once at most (wedges under 30 px where a lateral meets the stem are left out)
+    assert 0.98 * mask.sum() <= sum(r["area_px"] for r in joined) <= mask.sum()
+    # a main stem leaning 25° stays whole and main
+    lean = np.zeros((300, 300), np.uint8)
+    cv2.line(lean, (100, 20), (100 + int(260 * np.tan(np.radians(25))), 280), 1, 12)
+    (only,) = stem_regions(lean.astype(bool))
+    assert only["kind"] == "main" and only["area_px"] == int(lean.sum())

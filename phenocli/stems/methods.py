@@ -53,35 +53,133 @@ def recognise_stems(image_bgr: np.ndarray, methods, models: StemModels, dem_para
     return out
 
 
+MAIN_MAX_TILT_DEG = 30.0   # a main stem's axis lies within this of vertical
+MAIN_MIN_RATIO = 4.5       # and it is this many times as long as wide (DEM's T_r)
+
+
+def _shape(pts: np.ndarray) -> tuple[float, float, float]:
+    """length_px, width_px of the minimum-area rectangle over the pixels' corners, and the angle (°)
+    of the pixels' principal axis from vertical; ``pts`` (N, 2) x, y."""
+    pts = pts.astype(np.float32)
+    # the pixels' corners, not their centres: a 10 px wide stem is 10 px wide, not 9
+    corners = np.concatenate([pts, pts + (1, 0), pts + (0, 1), pts + (1, 1)]).astype(np.float32)
+    _, (rw, rh), _ = cv2.minAreaRect(corners)
+    length, width = max(rw, rh), max(min(rw, rh), 1.0)
+    if len(pts) < 2:
+        return float(length), float(width), 0.0
+    evals, evecs = np.linalg.eigh(np.cov((pts - pts.mean(axis=0)).T))
+    ax = evecs[:, int(np.argmax(evals))]
+    return float(length), float(width), float(np.degrees(np.arctan2(abs(ax[0]), abs(ax[1]))))
+
+
+def _is_main(length: float, width: float, from_vertical: float) -> bool:
+    return from_vertical <= MAIN_MAX_TILT_DEG and length / width >= MAIN_MIN_RATIO
+
+
+def _segment_opening(m: np.ndarray, length: int, degrees) -> np.ndarray:
+    """The pixels of ``m`` covered by a straight segment of ``length`` px lying wholly in ``m``, at
+    any of ``degrees`` from vertical (bool, m's shape)."""
+    half = length // 2
+    padded = cv2.copyMakeBorder(m.astype(np.uint8), half, half, half, half, cv2.BORDER_CONSTANT, value=0)
+    kept = np.zeros(padded.shape, np.uint8)
+    for deg in degrees:
+        kernel = np.zeros((2 * half + 1, 2 * half + 1), np.uint8)
+        dx, dy = half * np.sin(np.radians(deg)), half * np.cos(np.radians(deg))
+        cv2.line(kernel, (int(round(half - dx)), int(round(half - dy))),
+                 (int(round(half + dx)), int(round(half + dy))), 1, 1)
+        kept |= cv2.morphologyEx(padded, cv2.MORPH_OPEN, kernel)
+    return kept[half:-half, half:-half].astype(bool) & m.astype(bool)
+
+
+def main_stem_part(region: np.ndarray) -> np.ndarray:
+    """The near-vertical stems inside a region that laterals join (bool, the region's shape).
+
+    A segment three stem widths long (the median run of region pixels along its rows) fits inside
+    a stem along its axis but not across a lateral leaving at more than about 45° from vertical:
+    the pixels such segments cover, at 30° or less from vertical, are the candidates. Each
+    connected candidate is then opened again along its own axis alone, which drops the wedges
+    where a lateral meets the stem (covered only by segments at other angles), so the stem's width
+    is its own."""
+    m = region.astype(np.uint8)
+    runs = []
+    for row in m:
+        d = np.diff(np.concatenate([[0], row, [0]]).astype(np.int8))
+        runs.extend(np.flatnonzero(d == -1) - np.flatnonzero(d == 1))
+    out = np.zeros(region.shape, bool)
+    if not runs:
+        return out
+    length = max(15, int(round(3 * float(np.median(runs)))))
+    step = 7.5
+    union = _segment_opening(m, length, np.arange(-MAIN_MAX_TILT_DEG, MAIN_MAX_TILT_DEG + step / 2, step))
+    n, lab = cv2.connectedComponents(union.astype(np.uint8), connectivity=8)
+    for j in range(1, n):
+        part = lab == j
+        ys, xs = np.nonzero(part)
+        if len(xs) < 2:
+            continue
+        pts = np.stack([xs, ys], axis=1).astype(float)
+        evals, evecs = np.linalg.eigh(np.cov((pts - pts.mean(axis=0)).T))
+        ax = evecs[:, int(np.argmax(evals))]
+        deg = float(np.degrees(np.arctan2(ax[0], ax[1])))
+        deg = (deg + 90.0) % 180.0 - 90.0          # the axis' direction, either way along it
+        out |= _segment_opening(part, length, [deg])
+    return out
+
+
 def stem_regions(mask: np.ndarray, min_area_px: int = 30) -> list[dict]:
-    """One dict per connected stem region of at least ``min_area_px`` px: stem_id, area_px, the
-    bounding box x1 y1 x2 y2 (px, x2/y2 exclusive), length_px and width_px of its minimum-area
-    rectangle, their ratio, and kind: 'main' (its principal axis within 30° of vertical and
-    length/width ≥ 4.5, DEM's T_r), 'lateral' (elongated, ratio ≥ 2, otherwise) or 'unknown'.
-    Decided by shape, not height, so a main stem broken up by leaves stays main."""
+    """One dict per stem region of at least ``min_area_px`` px: stem_id, area_px, the bounding box
+    x1 y1 x2 y2 (px, x2/y2 exclusive), length_px and width_px of its minimum-area rectangle, their
+    ratio, and kind: 'main' (its principal axis within 30° of vertical and length/width ≥ 4.5, DEM's
+    T_r), 'lateral' (elongated, ratio ≥ 2, otherwise) or 'unknown'. Decided by shape, not height,
+    so a main stem broken up by leaves stays main.
+
+    A connected region that is not main as a whole (a learned mask joins the laterals to the main
+    stem they grow from) is split: its main stem (:func:`main_stem_part`), when that is main by the
+    same rule, is one row and the pieces left (the laterals) are rows of their own, so the main
+    stem's width is a stem's width and not the plant's."""
     m = np.asarray(mask, bool).astype(np.uint8)
     n, lab, stats, _ = cv2.connectedComponentsWithStats(m, connectivity=8)
-    rows = []
+    pieces = []      # (bool mask of the piece within its box, x0, y0, kind or None)
     for k in range(1, n):
         area = int(stats[k, cv2.CC_STAT_AREA])
         if area < min_area_px:
             continue
-        ys, xs = np.nonzero(lab == k)
-        pts = np.stack([xs, ys], axis=1).astype(np.float32)
-        # the pixels' corners, not their centres: a 10 px wide stem is 10 px wide, not 9
-        corners = np.concatenate([pts, pts + (1, 0), pts + (0, 1), pts + (1, 1)]).astype(np.float32)
-        _, (rw, rh), _ = cv2.minAreaRect(corners)
-        length, width = max(rw, rh), max(min(rw, rh), 1.0)
-        # orientation from the principal axis of the pixels: angle of that axis from vertical
-        evals, evecs = np.linalg.eigh(np.cov((pts - pts.mean(axis=0)).T))
-        ax = evecs[:, int(np.argmax(evals))]
-        from_vertical = float(np.degrees(np.arctan2(abs(ax[0]), abs(ax[1]))))
-        ratio = length / width
-        kind = "main" if from_vertical <= 30.0 and ratio >= 4.5 else ("lateral" if ratio >= 2.0 else "unknown")
         x, y, w_, h_ = (int(stats[k, i]) for i in (cv2.CC_STAT_LEFT, cv2.CC_STAT_TOP, cv2.CC_STAT_WIDTH,
                                                    cv2.CC_STAT_HEIGHT))
-        rows.append({"stem_id": len(rows), "area_px": area, "x1": x, "y1": y, "x2": x + w_, "y2": y + h_,
-                     "length_px": round(float(length), 1), "width_px": round(float(width), 1),
+        region = lab[y:y + h_, x:x + w_] == k
+        ys, xs = np.nonzero(region)
+        if _is_main(*_shape(np.stack([xs, ys], axis=1))):
+            pieces.append((region, x, y, "main"))
+            continue
+        main = main_stem_part(region)
+        nm, mlab = cv2.connectedComponents(main.astype(np.uint8), connectivity=8)
+        found = np.zeros(region.shape, bool)
+        for j in range(1, nm):
+            part = mlab == j
+            py, px = np.nonzero(part)
+            if len(px) >= min_area_px and _is_main(*_shape(np.stack([px, py], axis=1))):
+                pieces.append((part, x, y, "main"))
+                found |= part
+        if not found.any():
+            pieces.append((region, x, y, None))
+            continue
+        # what is left is laterals (and bits of the junctions): not main, whatever its shape
+        nr, rlab = cv2.connectedComponents((region & ~found).astype(np.uint8), connectivity=8)
+        for j in range(1, nr):
+            part = rlab == j
+            if part.sum() >= min_area_px:
+                pieces.append((part, x, y, "not main"))
+    rows = []
+    for part, x0, y0, kind in pieces:
+        ys, xs = np.nonzero(part)
+        length, width, from_vertical = _shape(np.stack([xs, ys], axis=1))
+        ratio = length / width
+        if kind is None or kind == "not main":
+            main = kind is None and _is_main(length, width, from_vertical)
+            kind = "main" if main else ("lateral" if ratio >= 2.0 else "unknown")
+        rows.append({"stem_id": len(rows), "area_px": int(part.sum()), "x1": x0 + int(xs.min()), "y1": y0 + int(ys.min()),
+                     "x2": x0 + int(xs.max()) + 1, "y2": y0 + int(ys.max()) + 1,
+                     "length_px": round(length, 1), "width_px": round(width, 1),
                      "ratio": round(float(ratio), 2), "kind": kind})
     return rows
 
