@@ -22,7 +22,7 @@ import numpy as np
 import pandas as pd
 import torch
 
-from phenocli.stems.methods import METHODS, StemModels, needed_models, recognise_stems
+from phenocli.stems.methods import METHODS, StemModels, needed_models, recognise_stems, stem_regions
 from phenocli.stems.nightsynth import write_night_scenes
 from phenocli.stems.stage import _load, _weights, run_stems
 
@@ -67,17 +67,30 @@ def main() -> int:
     print(pd.DataFrame(by_distance).pivot(index="method", columns="distance_mm", values="F1")
           .reindex(list(METHODS)).to_string(float_format=lambda v: f"{v:.1f}"))
 
+    stems = pd.read_csv(work / "out" / "stems.csv")
+    has_main = stems[stems["kind"] == "main"].groupby("method")["frame"].nunique()
+    truth_main = sum(any(r["kind"] == "main" for r in stem_regions(cv2.imread(str(p), cv2.IMREAD_GRAYSCALE) > 127))
+                     for p in sorted((scenes / "masks").glob("*.png")))
+    print(f"\nimages with a main stem in stems.csv (of {res.images}): truth masks {truth_main}, "
+          + ", ".join(f"{m} {int(has_main.get(m, 0))}" for m in METHODS))
+
     images = [cv2.imread(str(p)) for p in sorted((scenes / "images").glob("*.png"))[: args.timing]]
     print(f"\nseconds per 640x480 image, each method alone (mean of {len(images)}, 1 torch thread)")
     for m in METHODS:
         models = StemModels()
         for k in needed_models([m]):
-            setattr(models, k, _load(_weights(args.maskrcnn if k == "maskrcnn" else args.cascade, k)))
+            setattr(models, k, _load(_weights(args.maskrcnn if k == "maskrcnn" else args.cascade, k), 0.5, k)[0])
         recognise_stems(images[0], [m], models)   # warm-up
         t = time.perf_counter()
         for img in images:
             recognise_stems(img, [m], models)
         print(f"  {m:<9} {(time.perf_counter() - t) / len(images):.3f} s")
+    masks = [cv2.imread(str(p), cv2.IMREAD_GRAYSCALE) > 127 for p in sorted((scenes / "masks").glob("*.png"))[: args.timing]]
+    t = time.perf_counter()
+    for mk in masks:
+        stem_regions(mk)
+    print(f"  stems.csv's regions (main stems split from their laterals): {(time.perf_counter() - t) / len(masks):.3f} s "
+          "a mask, for each method")
     print(f"outputs kept in {work}")
     return 0
 

@@ -380,9 +380,9 @@ def test_min_score_below_the_weights_own_floor_reaches_the_model(folder, tmp_pat
     seen = []
     real = stage._load
 
-    def spy(*args):
-        m = real(*args)
-        seen.append(m)
+    def spy(*args, **kw):
+        m = real(*args, **kw)
+        seen.append(m[0])
         return m
     stage._load = spy
     try:
@@ -448,12 +448,14 @@ def test_files_stems_did_not_write_are_never_overwritten_or_removed(tmp_path):
 
 def test_stem_weights_given_for_the_other_method_and_settings_out_of_range_are_refused(folder, tmp_path):
     runner = CliRunner()
+    from phenocli.stages.detect import WEIGHTS_DIR
     base = ["stems", str(folder / "images"), "--out", str(tmp_path / "o"), "-q"]
+    net, cas = WEIGHTS_DIR / "stems_maskrcnn.pt", WEIGHTS_DIR / "stems_cascade.pt"
     cases = [
-        (["--method", "cascade", "--cascade", "weights/stems_maskrcnn.pt"],
-         "weights/stems_maskrcnn.pt: weights trained for the maskrcnn method (`phenocli train stems`), given as --cascade"),
-        (["--method", "maskrcnn", "--maskrcnn", "weights/stems_cascade.pt"],
-         "weights/stems_cascade.pt: weights trained for the cascade method (`phenocli train cascade`), given as --maskrcnn"),
+        (["--method", "cascade", "--cascade", str(net)],
+         f"{net}: weights trained for the maskrcnn method (`phenocli train stems`), given as --cascade"),
+        (["--method", "maskrcnn", "--maskrcnn", str(cas)],
+         f"{cas}: weights trained for the cascade method (`phenocli train cascade`), given as --maskrcnn"),
         (["--method", "dem", "--min-score", "2"], "--min-score must be between 0 and 1, got 2"),
         (["--method", "dem", "--min-score", "-1"], "--min-score must be between 0 and 1, got -1"),
         (["--method", "dem", "--dem-param", "min_dual_fraction=5"], "--dem-param min_dual_fraction=5: a fraction, at most 1"),
@@ -509,14 +511,65 @@ def test_a_main_stem_joined_by_its_laterals_is_reported_as_main_with_a_stems_wid
     joined = stem_regions(mask.astype(bool))
     main = [r for r in joined if r["kind"] == "main"]
     assert len(main) == 1
-    assert main[0]["width_px"] == pytest.approx(12, abs=1.5) and main[0]["length_px"] == pytest.approx(280, abs=4)
-    assert (main[0]["x1"], main[0]["y1"], main[0]["x2"], main[0]["y2"]) == (140, 10, 152, 290)
+    # the width is the stem's (the plant's, 110 px, before the split), widened at most 2 px by the
+    # laterals' round caps where they join it
+    assert 12 <= main[0]["width_px"] <= 14 and main[0]["length_px"] == pytest.approx(280, abs=4)
+    assert (main[0]["y1"], main[0]["y2"]) == (10, 290) and 138 <= main[0]["x1"] <= 140 and 152 <= main[0]["x2"] <= 154
     laterals = [r for r in joined if r["kind"] == "lateral"]
     assert len(laterals) == 2 and all(r["ratio"] > 4 for r in laterals)
     # every pixel is reported once at most (wedges under 30 px where a lateral meets the stem are left out)
     assert 0.98 * mask.sum() <= sum(r["area_px"] for r in joined) <= mask.sum()
+    # laterals leaving at 35-45° (the root of which fits a segment at 30°), and two from one point
+    for deg in (35, 45):
+        m = np.zeros((300, 300), np.uint8)
+        cv2.rectangle(m, (140, 10), (151, 289), 1, -1)
+        cv2.line(m, (150, 200), (int(150 + 100 * np.sin(np.radians(deg))), int(200 - 100 * np.cos(np.radians(deg)))), 1, 9)
+        rows = stem_regions(m.astype(bool))
+        assert [r["kind"] for r in rows] == ["main", "lateral"], rows
+        assert 12 <= rows[0]["width_px"] <= 14 and (rows[0]["y1"], rows[0]["y2"]) == (10, 290)
+    v = np.zeros((300, 300), np.uint8)
+    cv2.rectangle(v, (140, 10), (151, 289), 1, -1)
+    cv2.line(v, (146, 150), (250, 50), 1, 9)
+    cv2.line(v, (146, 150), (40, 50), 1, 9)
+    rows = stem_regions(v.astype(bool))
+    assert sorted(r["kind"] for r in rows) == ["lateral", "lateral", "main"]
+    # a curving main stem joined by a lateral is one main row, ends and all
+    c = np.zeros((400, 300), np.uint8)
+    ys = np.arange(10, 390)
+    xs = (150 + 40 * np.sin(ys / 380 * np.pi)).astype(int)
+    for x_, y_ in zip(xs, ys):
+        cv2.circle(c, (int(x_), int(y_)), 6, 1, -1)
+    cv2.line(c, (int(xs[200]), 210), (int(xs[200]) + 90, 150), 1, 9)
+    rows = stem_regions(c.astype(bool))
+    assert sorted(r["kind"] for r in rows) == ["lateral", "main"]
+    main = next(r for r in rows if r["kind"] == "main")
+    assert (main["y1"], main["y2"]) == (4, 396)
     # a main stem leaning 25° stays whole and main
     lean = np.zeros((300, 300), np.uint8)
     cv2.line(lean, (100, 20), (100 + int(260 * np.tan(np.radians(25))), 280), 1, 12)
     (only,) = stem_regions(lean.astype(bool))
     assert only["kind"] == "main" and only["area_px"] == int(lean.sum())
+
+
+def test_an_image_named_like_a_pattern_and_a_damaged_state_file(folder, tmp_path, tiny_weights):
+    import json
+    img, _ = scene(0)
+    (folder / "images" / "img0[1].png").write_bytes(b"not an image")     # a glob pattern for img01
+    cv2.imwrite(str(folder / "images" / "img01.png"), img)
+    out = tmp_path / "out"
+    args = ["stems", str(folder / "images"), "--out", str(out), "--method", "dem,maskrcnn", "--maskrcnn",
+            str(tiny_weights), "-q"]
+    r = CliRunner().invoke(app, args)
+    assert r.exit_code == 1                                            # img0[1] cannot be read
+    for rel in ("img01.png", "dem/img01.png", "maskrcnn/img01.png"):  # and img01's masks are not taken with it
+        assert (out / "masks" / rel).is_file(), rel
+    state = out / ".phenocli" / "stems_state.json"
+    for damaged in ("{", json.dumps({"key": "x", "files": []}),
+                    json.dumps({"key": "x", "files": {"../../escape.png": ["img0", "dem", "k", "1:1"]}})):
+        state.write_text(damaged)
+        (tmp_path / "escape.png").write_bytes(b"keep")
+        r = CliRunner().invoke(app, args)
+        assert r.exit_code == 1 and "0 reused" in r.output, r.output   # redone, not an exit 3
+        assert (tmp_path / "escape.png").read_bytes() == b"keep"
+    r = CliRunner().invoke(app, args)
+    assert "4 reused" in r.output

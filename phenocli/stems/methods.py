@@ -91,38 +91,39 @@ def _segment_opening(m: np.ndarray, length: int, degrees) -> np.ndarray:
     return kept[half:-half, half:-half].astype(bool) & m.astype(bool)
 
 
+def _row_runs(m: np.ndarray) -> list[int]:
+    """Lengths (px) of the runs of set pixels along the rows of ``m``."""
+    runs = []
+    for row in m.astype(np.int8):
+        d = np.diff(np.concatenate([[0], row, [0]]))
+        runs.extend((np.flatnonzero(d == -1) - np.flatnonzero(d == 1)).tolist())
+    return runs
+
+
 def main_stem_part(region: np.ndarray) -> np.ndarray:
     """The near-vertical stems inside a region that laterals join (bool, the region's shape).
 
     A segment three stem widths long (the median run of region pixels along its rows) fits inside
-    a stem along its axis but not across a lateral leaving at more than about 45° from vertical:
-    the pixels such segments cover, at 30° or less from vertical, are the candidates. Each
-    connected candidate is then opened again along its own axis alone, which drops the wedges
-    where a lateral meets the stem (covered only by segments at other angles), so the stem's width
-    is its own."""
+    a stem along its axis but not across a lateral leaving at much more than 30° from vertical:
+    the pixels such segments cover, at 30° or less from vertical, are the candidates. A candidate
+    can still hold the root of a lateral at 35–45°, so each connected one is taken again at its
+    own direction only (the 2.5° step that covers most of it, ±7.5°),
+    which drops those roots and the wedges where laterals meet the stem: the stem's width is its own.
+    """
     m = region.astype(np.uint8)
-    runs = []
-    for row in m:
-        d = np.diff(np.concatenate([[0], row, [0]]).astype(np.int8))
-        runs.extend(np.flatnonzero(d == -1) - np.flatnonzero(d == 1))
     out = np.zeros(region.shape, bool)
+    runs = _row_runs(m)
     if not runs:
         return out
     length = max(15, int(round(3 * float(np.median(runs)))))
-    step = 7.5
-    union = _segment_opening(m, length, np.arange(-MAIN_MAX_TILT_DEG, MAIN_MAX_TILT_DEG + step / 2, step))
+    fine = np.arange(-MAIN_MAX_TILT_DEG, MAIN_MAX_TILT_DEG + 1.25, 2.5)
+    union = _segment_opening(m, length, fine[::3])        # every 7.5°
     n, lab = cv2.connectedComponents(union.astype(np.uint8), connectivity=8)
     for j in range(1, n):
         part = lab == j
-        ys, xs = np.nonzero(part)
-        if len(xs) < 2:
-            continue
-        pts = np.stack([xs, ys], axis=1).astype(float)
-        evals, evecs = np.linalg.eigh(np.cov((pts - pts.mean(axis=0)).T))
-        ax = evecs[:, int(np.argmax(evals))]
-        deg = float(np.degrees(np.arctan2(ax[0], ax[1])))
-        deg = (deg + 90.0) % 180.0 - 90.0          # the axis' direction, either way along it
-        out |= _segment_opening(part, length, [deg])
+        best = max(fine, key=lambda deg: int(_segment_opening(part, length, [deg]).sum()))
+        near = fine[np.abs(fine - best) <= 7.5 + 1e-6]
+        out |= _segment_opening(part, length, near)
     return out
 
 
@@ -139,7 +140,7 @@ def stem_regions(mask: np.ndarray, min_area_px: int = 30) -> list[dict]:
     stem's width is a stem's width and not the plant's."""
     m = np.asarray(mask, bool).astype(np.uint8)
     n, lab, stats, _ = cv2.connectedComponentsWithStats(m, connectivity=8)
-    pieces = []      # (bool mask of the piece within its box, x0, y0, kind or None)
+    pieces = []      # (bool mask of the piece within its box, x0, y0, main: True, False, or None to judge)
     for k in range(1, n):
         area = int(stats[k, cv2.CC_STAT_AREA])
         if area < min_area_px:
@@ -149,34 +150,41 @@ def stem_regions(mask: np.ndarray, min_area_px: int = 30) -> list[dict]:
         region = lab[y:y + h_, x:x + w_] == k
         ys, xs = np.nonzero(region)
         if _is_main(*_shape(np.stack([xs, ys], axis=1))):
-            pieces.append((region, x, y, "main"))
+            pieces.append((region, x, y, True))
             continue
-        main = main_stem_part(region)
-        nm, mlab = cv2.connectedComponents(main.astype(np.uint8), connectivity=8)
-        found = np.zeros(region.shape, bool)
+        nm, mlab = cv2.connectedComponents(main_stem_part(region).astype(np.uint8), connectivity=8)
+        mains = []
         for j in range(1, nm):
             part = mlab == j
             py, px = np.nonzero(part)
             if len(px) >= min_area_px and _is_main(*_shape(np.stack([px, py], axis=1))):
-                pieces.append((part, x, y, "main"))
-                found |= part
-        if not found.any():
-            pieces.append((region, x, y, None))
+                mains.append(part)
+        if not mains:
+            pieces.append((region, x, y, False))
             continue
-        # what is left is laterals (and bits of the junctions): not main, whatever its shape
+        # what is left is laterals, and strips along the stem where a curving stem leaves the
+        # direction it was taken at: a piece no farther from a main stem than a stem's width is
+        # the stem's (a lateral reaches farther out)
+        found = np.logical_or.reduce(mains)
+        width_px = float(np.median(_row_runs(region)))
         nr, rlab = cv2.connectedComponents((region & ~found).astype(np.uint8), connectivity=8)
+        rest = []
         for j in range(1, nr):
             part = rlab == j
-            if part.sum() >= min_area_px:
-                pieces.append((part, x, y, "not main"))
+            near = [i for i, mp in enumerate(mains)
+                    if cv2.distanceTransform((~mp).astype(np.uint8), cv2.DIST_L2, 3)[part].max() <= width_px]
+            if near:
+                mains[near[0]] = mains[near[0]] | part
+                continue
+            rest.append(part)
+        pieces += [(mp, x, y, True) for mp in mains]
+        pieces += [(part, x, y, False) for part in rest if part.sum() >= min_area_px]
     rows = []
-    for part, x0, y0, kind in pieces:
+    for part, x0, y0, main in pieces:
         ys, xs = np.nonzero(part)
-        length, width, from_vertical = _shape(np.stack([xs, ys], axis=1))
+        length, width, _ = _shape(np.stack([xs, ys], axis=1))
         ratio = length / width
-        if kind is None or kind == "not main":
-            main = kind is None and _is_main(length, width, from_vertical)
-            kind = "main" if main else ("lateral" if ratio >= 2.0 else "unknown")
+        kind = "main" if main else ("lateral" if ratio >= 2.0 else "unknown")
         rows.append({"stem_id": len(rows), "area_px": int(part.sum()), "x1": x0 + int(xs.min()), "y1": y0 + int(ys.min()),
                      "x2": x0 + int(xs.max()) + 1, "y2": y0 + int(ys.max()) + 1,
                      "length_px": round(length, 1), "width_px": round(width, 1),

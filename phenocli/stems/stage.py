@@ -18,6 +18,7 @@ the image file are unchanged.
 
 from __future__ import annotations
 
+import hashlib
 import json
 import math
 import time
@@ -34,7 +35,7 @@ from ..errors import PhenoError
 from ..imagefiles import read_image, read_raw
 from ..inputs import IMAGE_EXTS
 from ..metrics import pixel_counts, precision_recall_f1
-from ..reports import atomic_write_csv, atomic_write_json, sha256_file, sha256_listing
+from ..reports import atomic_write_csv, atomic_write_json, sha256_listing
 from ..runner import STATE_SAVE_S
 from .methods import METHODS, StemModels, needed_models, overlay, recognise_stems, stem_regions
 
@@ -115,10 +116,12 @@ def _weights(param: Path | None, name: str) -> Path:
     return Path(param) if param else WEIGHTS_DIR / WEIGHTS[name]
 
 
-def _load(path: Path, score_threshold: float, role: str = "maskrcnn"):
-    """The stem Mask R-CNN of ``path`` for ``role`` (``maskrcnn``: on whole images, ``cascade``: on
-    the duality-edge method's regions), ready for inference, keeping instances down to
-    ``score_threshold``. The two are one architecture, so the file's training meta tells them apart."""
+def _load(path: Path, score_threshold: float, role: str = "maskrcnn", given: bool = True):
+    """(model, sha256 of the file): the stem Mask R-CNN of ``path`` for ``role`` (``maskrcnn``: on
+    whole images, ``cascade``: on the duality-edge method's regions), ready for inference, keeping
+    instances down to ``score_threshold``. The two are one architecture, so the file's training meta
+    tells them apart (a file without that record is taken for either); ``given``: the path came
+    from --maskrcnn/--cascade, not the default."""
     from ..models.inference import prepare_for_inference
     from ..models.weights import load_weights
     train = "cascade" if role == "cascade" else "stems"
@@ -128,13 +131,14 @@ def _load(path: Path, score_threshold: float, role: str = "maskrcnn"):
     made_for = info["meta"].get("cascade")
     if made_for is not None and bool(made_for) != (role == "cascade"):
         flag = "--cascade" if role == "cascade" else "--maskrcnn"
+        how = f"given as {flag}" if given else f"the default {role} weights (replace the file, or give {flag})"
         raise PhenoError(path, f"weights trained for the {'cascade' if made_for else 'maskrcnn'} method "
-                               f"(`phenocli train {'cascade' if made_for else 'stems'}`), given as {flag}")
+                               f"(`phenocli train {'cascade' if made_for else 'stems'}`), {how}")
     # the file's own floor (0.3 for the shipped ones) would hide instances a lower --min-score asks for
     heads = getattr(model, "roi_heads", None)
     if heads is not None and getattr(heads, "score_thresh", 0.0) > score_threshold:
         heads.score_thresh = float(score_threshold)
-    return prepare_for_inference(model)   # inference only: same outputs, faster on the CPU
+    return prepare_for_inference(model), info["sha256"]   # inference only: same outputs, faster on the CPU
 
 
 def truth_index(truth: Path) -> dict[str, Path]:
@@ -203,8 +207,9 @@ def _method_keys(methods: list[str], weights_sha: dict[str, str], dem_params, sc
     cas = {"cascade": weights_sha.get("cascade"), "score_threshold": score_threshold}
     parts = {"dem": {"dem": dem}, "maskrcnn": net, "cascade": {"dem": dem, **cas},
              "hybrid": {"dem": dem, **net, **cas}}
-    return {m: json.dumps({"phenocli": __version__, "method": m, **parts[m]}, sort_keys=True, default=str)
-            for m in methods}
+    # a short hash of each, as every mask file's record holds its method's key
+    return {m: hashlib.sha256(json.dumps({"phenocli": __version__, "method": m, **parts[m]}, sort_keys=True,
+                                         default=str).encode()).hexdigest()[:16] for m in methods}
 
 
 def _targets(name: str, methods: list[str]) -> dict[str, str]:
@@ -217,7 +222,7 @@ def _targets(name: str, methods: list[str]) -> dict[str, str]:
 
 
 def _listing(paths: list[Path], root: Path) -> str | None:
-    """sha256_listing of the files still there (name, size and mtime: what a rerun keys on)."""
+    """sha256_listing of the files still there (name, size and mtime to the second)."""
     return sha256_listing([p for p in paths if p.is_file()], root)
 
 
@@ -251,8 +256,9 @@ def _forget(out: Path, name: str, files: dict) -> None:
     """Remove an image's masks and overlay of an earlier run, and their records."""
     for rel in [r for r, e in files.items() if e[0] == name]:
         files.pop(rel)
-    for f in [out / "masks" / f"{name}.png", out / "overlays" / f"{name}.png",
-              *(out / "masks").glob(f"*/{name}.png")]:
+    folders = [d for d in (out / "masks").iterdir() if d.is_dir()] if (out / "masks").is_dir() else []
+    # paths built, not globbed: an image named a[1] must not take a1's masks with it
+    for f in [out / "masks" / f"{name}.png", out / "overlays" / f"{name}.png", *(d / f"{name}.png" for d in folders)]:
         f.unlink(missing_ok=True)
 
 
@@ -263,15 +269,31 @@ def _remove_unlisted(out: Path, names: set[str], files: dict) -> None:
         _forget(out, name, files)
 
 
-def _reusable(out: Path, files: dict, name: str, method: str, key: str, sig: str, prefer: str) -> np.ndarray | None:
-    """The mask an earlier run wrote for this image, method, key and image file (``prefer``, the
-    file it goes to, first), or None."""
-    found = [r for r, e in files.items() if e == [name, method, key, sig]]
-    for rel in sorted(found, key=lambda r: r != prefer):
-        m = cv2.imread(str(out / rel), cv2.IMREAD_GRAYSCALE)
-        if m is not None:
-            return m > 127
+def _reusable(out: Path, files: dict, rels: list[str], record: list, prefer: str) -> np.ndarray | None:
+    """The mask an earlier run wrote under ``record`` (image name, method, key, image signature),
+    looked for among ``rels`` (that image's recorded files; ``prefer``, the file it goes to, first), or None."""
+    for rel in sorted((r for r in rels if files.get(r) == record), key=lambda r: r != prefer):
+        if (out / rel).is_file():
+            m = cv2.imread(str(out / rel), cv2.IMREAD_GRAYSCALE)
+            if m is not None:
+                return m > 127
     return None
+
+
+def _read_state(path: Path) -> dict:
+    """The stems state of an earlier run, or {} where there is none or it cannot be trusted
+    (damaged, another layout, a record outside OUT/masks/): everything is then redone."""
+    try:
+        state = json.loads(path.read_text())
+    except (OSError, ValueError):
+        return {}
+    files = state.get("files") if isinstance(state, dict) else None
+    if not isinstance(files, dict):
+        return {}
+    ok = {r: e for r, e in files.items()
+          if isinstance(e, list) and len(e) == 4 and all(isinstance(v, str) for v in e)
+          and r.startswith("masks/") and r.endswith(".png") and ".." not in Path(r).parts}
+    return {"key": state.get("key"), "files": ok}
 
 
 def run_stems(input: Path, out: Path, methods: list[str], *, truth: Path | None = None, overlays: bool = False,
@@ -306,17 +328,18 @@ def run_stems(input: Path, out: Path, methods: list[str], *, truth: Path | None 
     need = needed_models(methods)
     paths = {k: _weights(maskrcnn if k == "maskrcnn" else cascade, k) for k in need}
     models = StemModels(score_threshold=score_threshold)
+    weights_sha = {}
     for k, p in paths.items():
-        setattr(models, k, _load(p, score_threshold, k))
+        net, weights_sha[k] = _load(p, score_threshold, k, given=(maskrcnn if k == "maskrcnn" else cascade) is not None)
+        setattr(models, k, net)
     dem_params = dem_params or DemParams()
-    weights_sha = {k: sha256_file(p) for k, p in paths.items()}
     keys = _method_keys(methods, weights_sha, dem_params, score_threshold)
     key = json.dumps({"methods": methods, "keys": keys}, sort_keys=True)
     state_path = out / ".phenocli" / "stems_state.json"
-    state = json.loads(state_path.read_text()) if state_path.is_file() and not force else {}
+    state = _read_state(state_path) if state_path.is_file() and not force else {}
     # files: {mask file relative to OUT: [image name, method, method key, image signature]}, for
     # every mask file whose content is known; a file not listed is redone
-    files = {r: e for r, e in (state.get("files") or {}).items() if isinstance(e, list) and len(e) == 4}
+    files = state.get("files") or {}
     if state.get("key") != key:
         # the reports describe the earlier settings: gone before the first mask of these is written
         for name in ("run.json", "stems.csv", "metrics.csv"):
@@ -333,9 +356,11 @@ def run_stems(input: Path, out: Path, methods: list[str], *, truth: Path | None 
     files = {r: e for r, e in files.items() if r not in wanted or wanted[r] == e}
     state = {"key": key, "files": files}
     atomic_write_json(state, state_path)
-    several = len(methods) > 1
     _remove_stale_reports(out, truth is not None, overlays)
     _remove_unlisted(out, {p.stem for p in images}, files)
+    recorded: dict[str, list[str]] = {}      # image name -> its files recorded by earlier runs
+    for rel, e in files.items():
+        recorded.setdefault(e[0], []).append(rel)
     res = StemsResult()
     rows, metric_rows = [], []
     pooled = {m: [0, 0, 0] for m in methods}
@@ -352,10 +377,10 @@ def run_stems(input: Path, out: Path, methods: list[str], *, truth: Path | None 
                 continue
             sig = sigs[name]
             targets = _targets(name, methods)
+            goes_to = {m: rel for rel, m in targets.items()}        # a method's own file: the last listed
             masks = {}
             for m in methods:
-                prefer = f"masks/{m}/{name}.png" if several else f"masks/{name}.png"
-                found = _reusable(out, files, name, m, keys[m], sig, prefer)
+                found = _reusable(out, files, recorded.get(name, []), [name, m, keys[m], sig], goes_to[m])
                 if found is not None:
                     masks[m] = found
             missing = [m for m in methods if m not in masks]
