@@ -147,7 +147,8 @@ def _run_folder(pipeline, input: Path, out: Path, calib, detections, force, dry_
     for p in result.outputs:
         typer.echo(f"  wrote {p}")
     if result.exit_code:
-        typer.echo(f"  {len(result.failures)} frame(s) failed, {result.skipped_inputs} input(s) skipped: "
+        damaged = f", {result.source_problems} damaged source(s)" if result.source_problems else ""
+        typer.echo(f"  {len(result.failures)} frame(s) failed, {result.skipped_inputs} input(s) skipped{damaged}: "
                    f"see {out / 'failures.csv'}", err=True)
         if exit:
             raise typer.Exit(EXIT_FAILED_FRAMES)
@@ -486,6 +487,8 @@ def exit_on_sigterm() -> None:
 
 
 STOPPED = {130: "Ctrl-C (SIGINT)", 143: "SIGTERM"}   # exit status -> what stopped the run
+# the commands whose rerun skips the work a stopped run finished
+RESUMABLE = {"width", "count", "detect", "segment", "disparity", "run", "stems", "extract"}
 
 
 def main_entry() -> None:
@@ -496,8 +499,9 @@ def main_entry() -> None:
         app()
     except SystemExit as stop:
         if stop.code in STOPPED:    # a cron log must show that the run was cut short, not finished
-            typer.echo(f"phenocli: stopped by {STOPPED[stop.code]}: what was finished is kept, and a rerun "
-                       "goes on from there", err=True)
+            resumes = next((a for a in sys.argv[1:] if not a.startswith("-")), None) in RESUMABLE
+            typer.echo(f"phenocli: stopped by {STOPPED[stop.code]}"
+                       + (": what was finished is kept, and a rerun goes on from there" if resumes else ""), err=True)
         raise
     except Exception as exc:  # a bug or an unforeseen input: still one line, and a distinct exit code
         if os.environ.get("PHENOCLI_DEBUG"):

@@ -62,11 +62,12 @@ class RunResult:
     failures: list[dict] = field(default_factory=list)
     outputs: list[Path] = field(default_factory=list)
     skipped_inputs: int = 0
+    source_problems: int = 0       # damage in what the frames came from (a bag cut short)
 
     @property
     def exit_code(self) -> int:
         """1 when a frame failed or an input was skipped (a cron job must notice), else 0."""
-        return 1 if self.failures or self.skipped_inputs else 0
+        return 1 if self.failures or self.skipped_inputs or self.source_problems else 0
 
 
 def image_size(calib: StereoCalibration, frames: list[Frame]) -> tuple[int, int]:
@@ -612,9 +613,10 @@ class Run:
                                                 "settings", "params": list(self.reused_disparity.values())}
         prov["result"] = {"frames": self.result.frames, "processed": self.result.done,
                           "already_done": self.result.skipped_done, "failed": len(self.result.failures),
-                          "skipped_inputs": len(self.disc.skipped) + len(self.opts.source_problems),
+                          "skipped_inputs": len(self.disc.skipped), "source_problems": len(self.opts.source_problems),
                           "warnings": self.warnings}
-        self.result.skipped_inputs = len(self.disc.skipped) + len(self.opts.source_problems)
+        self.result.skipped_inputs = len(self.disc.skipped)
+        self.result.source_problems = len(self.opts.source_problems)
         atomic_write_json(prov, self.out / "run.json")
         return self.result
 

@@ -172,7 +172,7 @@ def test_windows_sampling_and_rerun(tmp_path):
     again = extract(p, tmp_path / "a", ExtractOptions(every=3))
     assert (again.written, again.existing) == (0, 4)
     # a window that starts after the bag ends is named as such, before any folder is made
-    with pytest.raises(PhenoError, match=r"--start 100 s is at or after the end of the bag, which spans 9 s"):
+    with pytest.raises(PhenoError, match=r"--start 100 s is at or after the end of the bag, which spans 9.0 s"):
         extract(p, tmp_path / "late", ExtractOptions(start_s=100.0))
     assert not (tmp_path / "late").exists()
 
@@ -494,10 +494,15 @@ def test_one_damaged_bag_is_recorded_in_its_failures_and_run_json(tmp_path):
     assert bad[["frame", "stage", "file"]].values.tolist() == [["", "extract", str(cut)]]
     assert bad["problem"][0].startswith("damaged or cut short at byte")
     assert bad["problem"][0].endswith("frame(s) extracted were processed")
+    assert "0 frame(s) failed, 0 input(s) skipped, 1 damaged source(s)" in r.output
     run = json.loads((out / "run.json").read_text())
-    assert run["result"]["skipped_inputs"] == 1
+    assert (run["result"]["skipped_inputs"], run["result"]["source_problems"]) == (0, 1)
     assert any(w.startswith(f"{cut}: damaged or cut short") for w in run["result"]["warnings"])
     assert len(list((out / "disparity").glob("*.npy"))) >= 1
+    # a window after what can be read of it names the damage
+    with pytest.raises(PhenoError, match=r"--start 100 s is at or after the end of what can be read of the bag "
+                                         r"\([0-9.]+ s; it is damaged or cut short at byte"):
+        extract(cut, tmp_path / "late", ExtractOptions(start_s=100.0))
 
 
 def test_a_folder_of_bags_none_of_which_runs_is_bad_input(tmp_path):

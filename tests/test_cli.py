@@ -167,6 +167,13 @@ def test_a_sigterm_stops_a_run_as_ctrl_c_does(folder, monkeypatch, capsys):
         assert stopped.value.code == {"SIGTERM": 143}.get(said, 130)
         assert capsys.readouterr().err.endswith(f"phenocli: stopped by {said}: what was finished is kept, and a "
                                                 "rerun goes on from there\n")
+    # a command that resumes nothing promises nothing
+    monkeypatch.setattr(cli, "app", lambda: (_ for _ in ()).throw(SystemExit(143)))
+    monkeypatch.setattr(sys, "argv", ["phenocli", "evaluate", str(out), "--truth", str(coco)])
+    with pytest.raises(SystemExit):
+        cli.main_entry()
+    signal.signal(signal.SIGTERM, before)
+    assert capsys.readouterr().err == "phenocli: stopped by SIGTERM\n"
     monkeypatch.setattr(runner.Run, "_width", real)
     r = invoke("width", inp, "-d", coco, "-o", out, "-q")
     assert r.exit_code == 0 and "2 frame(s) processed, 1 already done" in r.output

@@ -408,8 +408,11 @@ def extract(bag_path: Path | str, out: Path | str, opts: ExtractOptions | None =
         res = ExtractResult(Path(bag_path), out, left_t, right_t)
         if opts.start_s is not None and info.start_ns is not None and info.end_ns is not None \
                 and int(opts.start_s * 1e9) >= info.end_ns - info.start_ns:
-            raise PhenoError(bag.path, f"--start {opts.start_s:g} s is at or after the end of the bag, which spans "
-                                       f"{(info.end_ns - info.start_ns) / 1e9:.3g} s")
+            damage = next((n for n in info.notes if n.startswith("damaged")), None)
+            span = f"{(info.end_ns - info.start_ns) / 1e9:.1f} s"
+            raise PhenoError(bag.path, f"--start {opts.start_s:g} s is at or after the end of the bag, which spans {span}"
+                                       if damage is None else f"--start {opts.start_s:g} s is at or after the end of "
+                                       f"what can be read of the bag ({span}; it is {damage})")
         res.notes += [n for n in info.notes if not n.startswith("damaged")]   # damage is reported once, below
         infos = _camera_infos(bag, {"left": tp.camera_info_for(info, left_t),
                                     "right": tp.camera_info_for(info, right_t)}, res.notes)
