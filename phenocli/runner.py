@@ -37,6 +37,9 @@ from .stages import width as width_stage
 
 FAILURE_COLUMNS = ["frame", "stage", "file", "problem"]
 STATE_SAVE_S = 5.0   # seconds between saves of OUT/.phenocli/state.json (and the stems' state) during a run
+# what a run writes, replaces or removes in OUT: only in a folder that is a run's (Run._check_ours)
+OWNED_FILES = ("stalks.csv", "frames.csv", "plots.csv", "row_stalks.csv", "run.json", "detections.json", "failures.csv")
+OWNED_FOLDERS = ("stalks", "disparity", "detections", "overlays")
 
 
 @dataclass
@@ -204,9 +207,26 @@ class Run:
             "width": self.calib.sha256 + self.det_sha,
             "count": self.calib.sha256,
         })
+        self._check_ours()
         self.result = RunResult(frames=len(self.disc.frames))
         for file, problem in opts.source_problems:     # printed already, where they were found
             self.warnings.append(f"{file}: {problem}")
+
+    def _check_ours(self) -> None:
+        """PhenoError unless what a run writes, replaces or removes in OUT (its reports and per-frame
+        folders) is absent or was written by phenocli, whose state file marks the folder as its own:
+        another frame folder's frames.csv, or a truth folder's stalks.csv, are never overwritten."""
+        if self._state_path().is_file():
+            return
+        for name in OWNED_FILES:
+            if (self.out / name).is_file():
+                raise PhenoError(self.out / name, "not written by a phenocli run into this folder (no "
+                                 ".phenocli/state.json), and the run would replace or remove it: give another --out")
+        for name in OWNED_FOLDERS:
+            d = self.out / name
+            if d.is_dir() and any(d.iterdir()):
+                raise PhenoError(d, "holds files not written by a phenocli run into this folder (no "
+                                    ".phenocli/state.json), which the run would replace or remove: give another --out")
 
     def _images_seen(self) -> str:
         """What the networks see: 'as-is' (images used as they are, by a rectified calibration or by
@@ -551,6 +571,10 @@ class Run:
     def execute(self) -> RunResult:
         self.out.mkdir(parents=True, exist_ok=True)
         self.state = self._load_state()
+        if not self._state_path().is_file():
+            # the folder is marked as a run's before its first output, so a run killed at once is
+            # still taken for one by the next
+            atomic_write_json(self.state, self._state_path())
         per_frame = any(n in PER_FRAME for n, _ in self.pipeline.stages)
         frames = self.disc.frames
         if per_frame:

@@ -327,6 +327,28 @@ def test_numeric_frame_names_keep_their_zeros(tmp_path):
     assert (tmp_path / "out" / "plots.csv").exists()  # positions from frames.csv were found
 
 
+def test_an_out_folder_a_run_did_not_make_is_never_overwritten(folder, tmp_path):
+    inp, coco, out = folder
+    other = tmp_path / "day2"                       # another frame folder, with its positions
+    write_input_folder(other, frames=("g0",))
+    before = {p.name: p.read_bytes() for p in other.glob("*.csv")}
+    assert "frames.csv" in before
+    r = invoke("width", inp, "-d", coco, "-o", other, "-q")
+    assert r.exit_code == 2 and r.output.count("\n") == 1
+    assert r.output.startswith(f"phenocli: {other / 'frames.csv'}: not written by a phenocli run into this folder")
+    assert {p.name: p.read_bytes() for p in other.glob("*.csv")} == before
+    truth = tmp_path / "truth"
+    (truth / "stalks").mkdir(parents=True)
+    (truth / "stalks" / "f0.csv").write_text("mine\n")
+    r = invoke("count", inp, "-d", coco, "-o", truth, "-q")
+    assert r.exit_code == 2 and f"{truth / 'stalks'}: holds files not written by a phenocli run" in r.output
+    assert (truth / "stalks" / "f0.csv").read_text() == "mine\n"
+    # a run's own folder, and one killed before its first save, are the run's
+    assert invoke("width", inp, "-d", coco, "-o", out, "-q").exit_code == 0
+    (out / ".phenocli" / "state.json").write_text("{}")
+    assert invoke("width", inp, "-d", coco, "-o", out, "-q").exit_code == 0
+
+
 def test_out_folder_named_like_a_pipeline(folder, monkeypatch):
     inp, coco, out = folder
     monkeypatch.chdir(out.parent)
