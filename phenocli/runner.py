@@ -190,6 +190,10 @@ class Run:
         self.plots = read_plots(self.disc.plots_csv) if self.disc.plots_csv and self.positions else None
         if self.disc.frames_csv and counts:
             unplaced = [f.name for f in self.disc.frames if f.name not in self.positions]
+            if unplaced and len(unplaced) == len(self.disc.frames) and self.positions:
+                # a typo or another drive's file: the row and plot reports would silently be missing
+                raise PhenoError(self.disc.frames_csv, f"names none of the input's {len(unplaced)} frame(s) (it has "
+                                 f"{sorted(self.positions)[0]!r}, the input {unplaced[0]!r}): is it another folder's?")
             if unplaced:
                 self._warn(f"{self.disc.frames_csv}: no position for {len(unplaced)} frame(s), e.g. {unplaced[0]}: "
                            "they are counted per frame but not on the row")

@@ -349,6 +349,18 @@ def test_an_out_folder_a_run_did_not_make_is_never_overwritten(folder, tmp_path)
     assert invoke("width", inp, "-d", coco, "-o", out, "-q").exit_code == 0
 
 
+def test_a_frames_csv_that_names_none_of_the_frames_is_refused(folder):
+    inp, coco, out = folder
+    (inp / "frames.csv").write_text("frame,position_m\nf_0,0.0\nf_1,0.1\n")        # a typo
+    r = invoke("count", inp, "-d", coco, "-o", out, "-q")
+    assert r.exit_code == 2 and not out.exists()
+    assert r.output == (f"phenocli: {inp / 'frames.csv'}: names none of the input's 3 frame(s) (it has 'f_0', the "
+                        "input 'f0'): is it another folder's?\n")
+    (inp / "frames.csv").write_text("frame,position_m\nf0,0.0\nf_1,0.1\n")          # one placed: a warning
+    r = invoke("count", inp, "-d", coco, "-o", out, "-q")
+    assert r.exit_code == 0 and "no position for 2 frame(s), e.g. f1" in r.output
+
+
 def test_out_folder_named_like_a_pipeline(folder, monkeypatch):
     inp, coco, out = folder
     monkeypatch.chdir(out.parent)

@@ -124,6 +124,8 @@ def test_exponents_without_a_dot_are_numbers():
     ("width.ground.max_points=2", "ground.max_points must be a whole number >= 3, not 2"),
     ("width.ground.iterations=0", "ground.iterations must be a whole number >= 1"),
     ("width.min_score=.nan", "min_score must be a finite number"),
+    ("width.min_score=95", "min_score is a detection score, between 0 and 1, not 95.0"),
+    ("count.min_score=-1", "min_score is a detection score, between 0 and 1, not -1"),
     ("width.occlusion_margin_px=-5", "occlusion_margin_px must be >= 0, not -5"),
 ])
 def test_ground_and_width_settings_out_of_range_are_refused(setting, expected):

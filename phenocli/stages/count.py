@@ -45,6 +45,12 @@ def validate_params(p: dict) -> list[str]:
             errs.append(f"{key} must be >= 0")
     if not float(p.get("row_depth_tol_m", 0)) > 0:
         errs.append("row_depth_tol_m must be > 0")
+    try:
+        score = float(p.get("min_score", 0.0))
+    except (TypeError, ValueError):
+        score = math.nan
+    if not 0 <= score <= 1:
+        errs.append(f"min_score is a detection score, between 0 and 1, not {p.get('min_score')!r}")
     if p.get("camera_looks") not in ("left", "right"):
         errs.append(f"camera_looks must be 'left' or 'right', not {p.get('camera_looks')!r}")
     return errs

@@ -95,6 +95,8 @@ def validate_params(p: dict) -> list[str]:
             errs.append(f"{name} must be a finite number, not {v!r}")
         elif lo is not None and not v > lo or hi is not None and not v < hi:
             errs.append(f"{name} must be " + (f"between {lo} and {hi}" if hi is not None else f"> {lo}") + f", not {v!r}")
+        elif key == "min_score" and not 0 <= v <= 1:
+            errs.append(f"min_score is a detection score, between 0 and 1, not {v!r}")
         elif lo is None and key != "min_score" and v < 0:
             errs.append(f"{name} must be >= 0, not {v!r}")
     if not 0 < float(p.get("min_valid_fraction", 0)) <= 1:
