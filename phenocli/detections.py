@@ -168,10 +168,14 @@ def _load_coco(path: Path, known: set[str]) -> tuple[dict[str, list[Detection]],
     if not isinstance(data, dict) or "images" not in data or "annotations" not in data:
         raise PhenoError(path, "not a COCO file: needs 'images' and 'annotations'")
     id_to_name: dict = {}
+    sizes: dict[str, tuple[int, int] | None] = {}
     for im in data["images"]:
         if not isinstance(im, dict) or "id" not in im or "file_name" not in im:
             raise PhenoError(path, "an image entry lacks 'id' or 'file_name'")
-        id_to_name[im["id"]] = frame_name_of(im["file_name"])
+        id_to_name[im["id"]] = name = frame_name_of(im["file_name"])
+        w, h = im.get("width"), im.get("height")
+        whole = all(isinstance(v, int) and not isinstance(v, bool) and v > 0 for v in (w, h))
+        sizes[name] = (w, h) if whole else None
     missing = sorted({n for n in id_to_name.values()} - known)
     if missing:
         more = f" and {len(missing) - 1} more" if len(missing) > 1 else ""
@@ -206,7 +210,8 @@ def _load_coco(path: Path, known: set[str]) -> tuple[dict[str, list[Detection]],
             rle = seg
         lean = _lean(ann.get("lean"), path, ann_id)
         out[id_to_name[ann["image_id"]]].append(Detection(det_id, x, y, x + w, y + h, score, polys, rle, path, lean))
-    return out, data.get("info") if isinstance(data.get("info"), dict) else {}
+    info = data.get("info") if isinstance(data.get("info"), dict) else {}
+    return out, {**info, IMAGE_SIZES: sizes}
 
 
 def _lean(value, path: Path, ann_id) -> int | None:
@@ -258,9 +263,14 @@ def boxes_found_on(info: dict) -> str | None:
     return images if isinstance(images, str) else None
 
 
+# the key under which read_detections' info gives a COCO file's images: {frame: (width, height) px,
+# or None where the file gives no size}; absent for a CSV, which lists no images
+IMAGE_SIZES = "phenocli_image_sizes"
+
+
 def read_detections(path: Path, frame_names: set[str]) -> tuple[dict[str, list[Detection]], dict]:
-    """({frame name: detections}, the file's COCO ``info``; {} for a CSV or a file without one).
-    Raises PhenoError for a bad file or one naming unknown images."""
+    """({frame name: detections}, the file's COCO ``info``, with its images' sizes under
+    IMAGE_SIZES; {} for a CSV). Raises PhenoError for a bad file or one naming unknown images."""
     path = Path(path)
     if not path.is_file():
         raise PhenoError(path, "detections file does not exist")

@@ -21,7 +21,7 @@ from tqdm import tqdm
 from . import disparity_io
 from .atomic import Throttled, atomic_write_bytes, check_out_folder
 from .calibration import FORM_NONE, StereoCalibration, load_calibration, no_calibration, unused_calibrations
-from .detections import (Detection, boxes_found_on, read_detections, read_frame_detections, write_coco,
+from .detections import (IMAGE_SIZES, Detection, boxes_found_on, read_detections, read_frame_detections, write_coco,
                          write_frame_detections)
 from .errors import FrameError, PhenoError
 from .imagefiles import bit_depth, read_raw, stored_size, to_bgr8
@@ -148,6 +148,7 @@ class Run:
                        "folder, or pass the file with --calib)")
         self.reused_disparity: dict[str, dict] = {}   # settings of cached disparity a pipeline without the stage read
         self.detections: dict[str, list[Detection]] | None = None
+        self.det_sizes: dict[str, tuple[int, int] | None] | None = None
         self.det_sha = ""
         needs_dets = any(pipeline.params(n) is not None for n in ("segment", "width"))
         if opts.detections is None and needs_dets and pipeline.params("detect") is None:
@@ -166,6 +167,9 @@ class Run:
             names = {f.name for f in self.disc.frames} | {s.name for s in self.disc.skipped}
             self.detections, info = read_detections(Path(opts.detections), names)
             self.det_sha = sha256_file(Path(opts.detections))
+            # a COCO file lists the images its tool looked at, with their sizes (None: a CSV)
+            self.det_sizes = info.get(IMAGE_SIZES)
+            self._check_detection_sizes()
             made_on = boxes_found_on(info)
             if made_on is not None and made_on != self._images_seen():
                 self._warn(f"{opts.detections}: its boxes were found on "
@@ -422,13 +426,40 @@ class Run:
         raise FrameError(frame.left, "no disparity: the input has no disparity/ or depth/ file for it and the "
                                      "pipeline has no disparity stage")
 
-    def _file_dets(self, frame: Frame) -> list[Detection]:
-        return copy.deepcopy(self.detections.get(frame.name, [])) if self.detections is not None else []
+    def _check_detection_sizes(self) -> None:
+        """A COCO file made on images of another size (a 640×480 export for 1280×960 frames) is a
+        fatal error, found before any work: its boxes would land on the wrong pixels. Only with a
+        calibration that gives the size; else each frame is checked against its own image."""
+        if self.calib.image_size is None or not self.det_sizes:
+            return
+        given = {n: s for n, s in self.det_sizes.items() if s is not None and n in {f.name for f in self.disc.frames}}
+        wrong = {n: s for n, s in given.items() if tuple(s) != tuple(self.calib.image_size)}
+        if given and len(wrong) == len(given):
+            name, (w, h) = next(iter(wrong.items()))
+            cw, ch = self.calib.image_size
+            raise PhenoError(Path(self.opts.detections), f"is for {w}×{h} images ({name}), the frames are {cw}×{ch}: "
+                             "its boxes would be on the wrong pixels (scale them, or export at the frames' size)")
+
+    def _file_dets(self, frame: Frame, shape: tuple[int, int]) -> list[Detection]:
+        """The detections file's boxes of ``frame``, whose image the run sees at ``shape`` (h, w) px.
+        FrameError when a COCO file does not list the frame (its tool did not look at it: that is
+        not "no stalk", which an image listed without annotations is) or lists it at another size."""
+        if self.detections is None:
+            return []
+        if self.det_sizes is not None:
+            if frame.name not in self.det_sizes:
+                raise FrameError(Path(self.opts.detections), "does not list this frame in its images: the tool that "
+                                 "made it did not look at it (list it without annotations for a frame with no stalk)")
+            size = self.det_sizes[frame.name]
+            if size is not None and tuple(size) != (shape[1], shape[0]):
+                raise FrameError(Path(self.opts.detections), f"lists this frame at {size[0]}×{size[1]}, the image "
+                                 f"the run sees is {shape[1]}×{shape[0]}")
+        return copy.deepcopy(self.detections.get(frame.name, []))
 
     def _detect(self, frame: Frame, pair) -> list[Detection]:
         """Boxes from the detections file, or from the detector (cached in OUT/detections/)."""
         if self.detections is not None:
-            return self._file_dets(frame)
+            return self._file_dets(frame, pair[0].shape[:2])
         if self._is_done("detect", frame):
             return read_frame_detections(self._boxes_out(frame))
         dets = detect_stage.detect_frame(self.models["detector"][0], pair[0], self.pipeline.params("detect"))
@@ -440,7 +471,7 @@ class Run:
         """The detections with the segmenter's masks (cached in OUT/detections/NAME.json)."""
         if self._is_done("segment", frame):
             return read_frame_detections(self._masks_out(frame))
-        dets = self._file_dets(frame) if dets is None else dets
+        dets = self._file_dets(frame, pair[0].shape[:2]) if dets is None else dets
         model = self.models.get("segmenter", (None, None))[0]
         dets = segment_stage.segment_frame(model, pair[0], dets, self.pipeline.params("segment"))
         write_frame_detections(self._masks_out(frame), dets)
@@ -448,7 +479,7 @@ class Run:
         return dets
 
     def _width(self, frame: Frame, pair, disparity: np.ndarray, dets: list[Detection] | None) -> pd.DataFrame:
-        dets = self._file_dets(frame) if dets is None else dets
+        dets = self._file_dets(frame, disparity.shape[:2]) if dets is None else dets
         rows, plane = width_stage.measure_frame(dets, disparity, self.calib, self.pipeline.params("width"))
         table = pd.DataFrame(rows, columns=width_stage.COLUMNS)
         table["frame"] = frame.name

@@ -319,6 +319,35 @@ def test_a_frame_without_detections_is_counted_as_zero(folder):
     assert (out / "plots.csv").exists() and (out / "run.json").exists()
 
 
+def test_a_coco_file_for_other_image_sizes_or_without_a_frame(folder):
+    inp, coco, out = folder
+    data = json.loads(coco.read_text())
+    assert {(im["width"], im["height"]) for im in data["images"]} == {(640, 600)}
+    small = json.loads(json.dumps(data))
+    for im in small["images"]:
+        im["width"], im["height"] = 320, 300
+    (inp.parent / "small.json").write_text(json.dumps(small))
+    r = invoke("width", inp, "-d", inp.parent / "small.json", "-o", out, "-q")
+    assert r.exit_code == 2 and not out.exists()
+    assert r.output == (f"phenocli: {inp.parent / 'small.json'}: is for 320×300 images (f0), the frames are 640×600: "
+                        "its boxes would be on the wrong pixels (scale them, or export at the frames' size)\n")
+    # one frame at another size, and one not listed: those two fail, the third is measured
+    one = json.loads(json.dumps(data))
+    one["images"][0]["width"] = 320
+    gone = one["images"][2]["id"]
+    one["images"] = one["images"][:2]
+    one["annotations"] = [a for a in one["annotations"] if a["image_id"] != gone]
+    (inp.parent / "one.json").write_text(json.dumps(one))
+    r = invoke("width", inp, "-d", inp.parent / "one.json", "-o", out, "-q")
+    assert r.exit_code == 1
+    fail = pd.read_csv(out / "failures.csv").set_index("frame")
+    assert fail.loc["f0", "problem"] == "lists this frame at 320×600, the image the run sees is 640×600"
+    assert fail.loc["f2", "problem"].startswith("does not list this frame in its images: the tool that made it did "
+                                                "not look at it")
+    assert fail.loc["f2", "file"] == str(inp.parent / "one.json")
+    assert list(pd.read_csv(out / "frames.csv")["frame"]) == ["f1"]
+
+
 def test_numeric_frame_names_keep_their_zeros(tmp_path):
     coco = write_input_folder(tmp_path / "in", frames=("0001", "0002", "0003"))
     r = invoke("width", tmp_path / "in", "-d", coco, "-o", tmp_path / "out", "-q")
