@@ -41,6 +41,8 @@ OutOpt = typer.Option(..., "--out", "-o", help="Output folder (created; reruns s
 CalibOpt = typer.Option(None, "--calib", help="Calibration folder or file (default: INPUT/calibration/).")
 DetOpt = typer.Option(None, "--detections", "-d", help="Stalk detections (COCO JSON with boxes/masks, or CSV of "
                       "boxes) instead of the learned detector.")
+LabelOpt = typer.Option(None, "--label", help="With a COCO --detections file of several categories: the stalks' "
+                        "category, or a shell pattern such as 'stalk*'.")
 DetectorOpt = typer.Option(None, "--detector", help="Detector weights file (default: weights/detector.pt).")
 SegmenterOpt = typer.Option(None, "--segmenter", help="Segmenter weights file (default: weights/segmenter.pt).")
 Rotate90Opt = typer.Option(False, "--rotate90", help="Detect on images turned 90° clockwise (the paper's option).")
@@ -69,7 +71,7 @@ def _bag_options(calib, left, right, start, end, every, min_travel_m, quiet, **m
 
 
 def _run(pipeline_ref: str, input: Path, out: Path, calib, detections, sets, force, dry_run, overlays, quiet,
-         extra: list[tuple[str, str, object]] | None = None, bag_opts=None) -> None:
+         extra: list[tuple[str, str, object]] | None = None, bag_opts=None, label: str | None = None) -> None:
     """Run a pipeline on a frame folder, or on each bag an input stands for (extracted first)."""
     from .bags.batch import bag_inputs, dry_run_lines, prepare_bags, write_batch_failures
     from .pipeline import load_pipeline, parse_override
@@ -83,7 +85,7 @@ def _run(pipeline_ref: str, input: Path, out: Path, calib, detections, sets, for
         pipeline = load_pipeline(pipeline_ref, from_set + (extra or []))
         bags = bag_inputs(input)
         if bags is None:
-            _run_folder(pipeline, input, out, calib, detections, force, dry_run, overlays, quiet)
+            _run_folder(pipeline, input, out, calib, detections, force, dry_run, overlays, quiet, label=label)
             return
         if bag_opts is None:
             bag_opts = _bag_options(calib, None, None, None, None, 1, 0.0, quiet)
@@ -106,7 +108,7 @@ def _run(pipeline_ref: str, input: Path, out: Path, calib, detections, sets, for
             worst = max(worst, EXIT_FAILED_FRAMES)
         try:
             code = _run_folder(pipeline, r.frames, r.out, None, detections, force, dry_run, overlays, quiet, exit=False,
-                               source_problems=[(str(r.bag), r.damage)] if r.damage else [])
+                               source_problems=[(str(r.bag), r.damage)] if r.damage else [], label=label)
         except PhenoError as exc:
             if single:
                 _fatal(exc)
@@ -127,11 +129,11 @@ def _run(pipeline_ref: str, input: Path, out: Path, calib, detections, sets, for
 
 
 def _run_folder(pipeline, input: Path, out: Path, calib, detections, force, dry_run, overlays, quiet,
-                exit: bool = True, source_problems: list[tuple[str, str]] | None = None) -> int:
+                exit: bool = True, source_problems: list[tuple[str, str]] | None = None, label: str | None = None) -> int:
     """Run ``pipeline`` on one frame folder and print what it did; return (or exit with) its exit code."""
     from .runner import RunOptions, run_pipeline
-    opts = RunOptions(input=input, out=out, calib=calib, detections=detections, force=force,
-                      overlays=overlays, dry_run=dry_run, progress=not quiet, source_problems=source_problems or [])
+    opts = RunOptions(input=input, out=out, calib=calib, detections=detections, force=force, overlays=overlays,
+                      dry_run=dry_run, progress=not quiet, source_problems=source_problems or [], detections_label=label)
     if exit:
         try:
             result = run_pipeline(pipeline, opts)
@@ -159,19 +161,19 @@ def _run_folder(pipeline, input: Path, out: Path, calib, detections, force, dry_
 @app.command()
 def run(pipeline: str = typer.Argument(..., help="Pipeline file, or a shipped pipeline's name (width, count, detect, segment, disparity)."),
         input: Path = InputArg, out: Path = OutOpt, calib: Optional[Path] = CalibOpt,
-        detections: Optional[Path] = DetOpt, set: Optional[list[str]] = SetOpt, force: bool = ForceOpt,
-        dry_run: bool = DryOpt, overlays: bool = OverlayOpt, quiet: bool = QuietOpt,
+        detections: Optional[Path] = DetOpt, label: Optional[str] = LabelOpt, set: Optional[list[str]] = SetOpt,
+        force: bool = ForceOpt, dry_run: bool = DryOpt, overlays: bool = OverlayOpt, quiet: bool = QuietOpt,
         left: Optional[str] = LeftOpt, right: Optional[str] = RightOpt, start: Optional[float] = StartOpt,
         end: Optional[float] = EndOpt, every: int = EveryOpt, min_travel_m: float = TravelOpt,
         tolerance: float = ToleranceOpt, position: str = PositionOpt, base_frame: Optional[str] = BaseFrameOpt):
     """Run a pipeline: its stages in order over every frame of INPUT."""
-    _run(pipeline, input, out, calib, detections, set, force, dry_run, overlays, quiet, bag_opts=_bag_options(calib, left, right, start, end, every, min_travel_m, quiet,
+    _run(pipeline, input, out, calib, detections, set, force, dry_run, overlays, quiet, label=label, bag_opts=_bag_options(calib, left, right, start, end, every, min_travel_m, quiet,
                                                    tolerance_s=tolerance, position=position, base_frame=base_frame))
 
 
 @app.command()
 def width(input: Path = InputArg, out: Path = OutOpt, detections: Optional[Path] = DetOpt,
-          calib: Optional[Path] = CalibOpt,
+          label: Optional[str] = LabelOpt, calib: Optional[Path] = CalibOpt,
           height_cm: Optional[float] = typer.Option(None, "--height-cm", help="Measure this far above the ground (default: 30.48)."),
           method: Optional[str] = typer.Option(None, "--method", help="tangent (viewing rays) or paper (px·Z/f)."),
           detector: Optional[Path] = DetectorOpt, segmenter: Optional[Path] = SegmenterOpt,
@@ -186,13 +188,13 @@ def width(input: Path = InputArg, out: Path = OutOpt, detections: Optional[Path]
         extra.append(_option_override("--height-cm", "width", "height_cm", height_cm))
     if method is not None:
         extra.append(_option_override("--method", "width", "method", method))
-    _run(str(config) if config else str(shipped("width")), input, out, calib, detections, set, force, dry_run, overlays, quiet, extra, bag_opts=_bag_options(calib, left, right, start, end, every, min_travel_m, quiet,
+    _run(str(config) if config else str(shipped("width")), input, out, calib, detections, set, force, dry_run, overlays, quiet, extra, label=label, bag_opts=_bag_options(calib, left, right, start, end, every, min_travel_m, quiet,
                                                    tolerance_s=tolerance, position=position, base_frame=base_frame))
 
 
 @app.command()
 def count(input: Path = InputArg, out: Path = OutOpt, detections: Optional[Path] = DetOpt,
-          calib: Optional[Path] = CalibOpt,
+          label: Optional[str] = LabelOpt, calib: Optional[Path] = CalibOpt,
           merge_tol_m: Optional[float] = typer.Option(None, "--merge-tol-m", help="Views of one stalk agree this closely along the row (default: 0.03)."),
           detector: Optional[Path] = DetectorOpt, segmenter: Optional[Path] = SegmenterOpt,
           rotate90: bool = Rotate90Opt, config: Optional[Path] = ConfigOpt, set: Optional[list[str]] = SetOpt, force: bool = ForceOpt,
@@ -204,7 +206,7 @@ def count(input: Path = InputArg, out: Path = OutOpt, detections: Optional[Path]
     extra = _model_overrides(detector, segmenter, rotate90)
     if merge_tol_m is not None:
         extra.append(_option_override("--merge-tol-m", "count", "merge_tol_m", merge_tol_m))
-    _run(str(config) if config else str(shipped("count")), input, out, calib, detections, set, force, dry_run, overlays, quiet, extra, bag_opts=_bag_options(calib, left, right, start, end, every, min_travel_m, quiet,
+    _run(str(config) if config else str(shipped("count")), input, out, calib, detections, set, force, dry_run, overlays, quiet, extra, label=label, bag_opts=_bag_options(calib, left, right, start, end, every, min_travel_m, quiet,
                                                    tolerance_s=tolerance, position=position, base_frame=base_frame))
 
 
@@ -251,7 +253,7 @@ def detect(input: Path = InputArg, out: Path = OutOpt, calib: Optional[Path] = C
 @app.command()
 def segment(input: Path = InputArg, out: Path = OutOpt,
             detections: Path = typer.Option(..., "--detections", "-d", help="Boxes to segment (COCO or CSV)."),
-            calib: Optional[Path] = CalibOpt, segmenter: Optional[Path] = SegmenterOpt,
+            label: Optional[str] = LabelOpt, calib: Optional[Path] = CalibOpt, segmenter: Optional[Path] = SegmenterOpt,
             config: Optional[Path] = ConfigOpt, set: Optional[list[str]] = SetOpt, force: bool = ForceOpt,
             dry_run: bool = DryOpt, quiet: bool = QuietOpt,
         left: Optional[str] = LeftOpt, right: Optional[str] = RightOpt, start: Optional[float] = StartOpt,
@@ -259,7 +261,7 @@ def segment(input: Path = InputArg, out: Path = OutOpt,
         tolerance: float = ToleranceOpt, position: str = PositionOpt, base_frame: Optional[str] = BaseFrameOpt):
     """Add learned stalk masks to a detections file: OUT/detections.json (COCO with RLE masks)."""
     _run(str(config) if config else str(shipped("segment")), input, out, calib, detections, set, force, dry_run, False,
-         quiet, _model_overrides(None, segmenter, False), bag_opts=_bag_options(calib, left, right, start, end, every, min_travel_m, quiet,
+         quiet, _model_overrides(None, segmenter, False), label=label, bag_opts=_bag_options(calib, left, right, start, end, every, min_travel_m, quiet,
                                                    tolerance_s=tolerance, position=position, base_frame=base_frame))
 
 

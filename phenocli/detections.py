@@ -158,7 +158,27 @@ def _check_rle(seg: dict, path: Path, ann_id) -> None:
         raise PhenoError(path, f"annotation {ann_id}: RLE 'counts' do not describe a {size[0]}×{size[1]} mask")
 
 
-def _load_coco(path: Path, known: set[str]) -> tuple[dict[str, list[Detection]], dict]:
+def _stalk_categories(data: dict, path: Path, label: str | None) -> set | None:
+    """The category ids whose annotations are stalks: those ``label`` names (a name or a shell
+    pattern), or None for all when the file's annotations are of one category (or none is named).
+    PhenoError for several categories and no ``label``, or a ``label`` that names none: a leaf
+    box in a CVAT export must not be counted as a stalk."""
+    from fnmatch import fnmatchcase
+    cats = {c.get("id"): str(c.get("name")) for c in data.get("categories") or [] if isinstance(c, dict)}
+    used = sorted({a.get("category_id") for a in data["annotations"] if isinstance(a, dict)}, key=str)
+    names = sorted({cats.get(c, str(c)) for c in used})
+    if label is None:
+        if len(used) > 1:
+            raise PhenoError(path, f"labels objects of {len(used)} categories ({', '.join(names)}): give the stalks' "
+                                   f"with --label NAME")
+        return None
+    keep = {c for c in used if fnmatchcase(cats.get(c, str(c)), label)}
+    if not keep:
+        raise PhenoError(path, f"no category matches --label {label!r} (its annotations are of: {', '.join(names) or 'none'})")
+    return keep
+
+
+def _load_coco(path: Path, known: set[str], label: str | None = None) -> tuple[dict[str, list[Detection]], dict]:
     try:
         data = json.loads(path.read_text())
     except (OSError, UnicodeDecodeError) as exc:
@@ -180,10 +200,15 @@ def _load_coco(path: Path, known: set[str]) -> tuple[dict[str, list[Detection]],
     if missing:
         more = f" and {len(missing) - 1} more" if len(missing) > 1 else ""
         raise PhenoError(path, f"names image '{missing[0]}'{more} that is not in the input folder")
+    if not isinstance(data["annotations"], list):
+        raise PhenoError(path, "not a COCO file: 'annotations' is not a list")
+    stalks = _stalk_categories(data, path, label)
     out: dict[str, list[Detection]] = {n: [] for n in id_to_name.values()}
     for k, ann in enumerate(data["annotations"]):
         if not isinstance(ann, dict):
             raise PhenoError(path, f"annotation #{k} is not an object")
+        if stalks is not None and ann.get("category_id") not in stalks:
+            continue
         ann_id = ann.get("id", k)
         if not isinstance(ann.get("image_id"), (int, str)) or ann.get("image_id") not in id_to_name:
             raise PhenoError(path, f"annotation {ann_id} refers to image_id {ann.get('image_id')} that is not listed")
@@ -268,15 +293,18 @@ def boxes_found_on(info: dict) -> str | None:
 IMAGE_SIZES = "phenocli_image_sizes"
 
 
-def read_detections(path: Path, frame_names: set[str]) -> tuple[dict[str, list[Detection]], dict]:
+def read_detections(path: Path, frame_names: set[str], label: str | None = None) -> tuple[dict[str, list[Detection]], dict]:
     """({frame name: detections}, the file's COCO ``info``, with its images' sizes under
-    IMAGE_SIZES; {} for a CSV). Raises PhenoError for a bad file or one naming unknown images."""
+    IMAGE_SIZES; {} for a CSV). ``label``: a COCO file's stalk category (:func:`_stalk_categories`).
+    Raises PhenoError for a bad file or one naming unknown images."""
     path = Path(path)
     if not path.is_file():
         raise PhenoError(path, "detections file does not exist")
     if path.suffix.lower() == ".csv":
+        if label is not None:
+            raise PhenoError(path, "a CSV of boxes has no categories: --label is for a COCO file")
         return _load_csv(path, frame_names), {}
-    return _load_coco(path, frame_names)
+    return _load_coco(path, frame_names, label)
 
 
 def load_detections(path: Path, frame_names: set[str]) -> dict[str, list[Detection]]:

@@ -55,6 +55,7 @@ class RunOptions:
     # (file, problem) found before the run on what it reads (a bag's damage): recorded in
     # failures.csv (stage "extract") and run.json's warnings, and the exit code says so
     source_problems: list[tuple[str, str]] = field(default_factory=list)
+    detections_label: str | None = None   # a COCO detections file's stalk category (name or shell pattern)
 
 
 @dataclass
@@ -162,10 +163,12 @@ class Run:
             raise PhenoError(Path(opts.detections), "is the file this run writes (OUT/detections.json), so the run "
                              "would replace what it reads: give another --out, or run width or count into this "
                              "one without --detections (they reuse the boxes phenocli detect wrote there)")
+        if opts.detections_label is not None and opts.detections is None:
+            raise PhenoError(None, "--label names the stalks' category of a --detections file: give the file")
         if opts.detections is not None:
             # frames skipped for a missing twin may be named too: they are already in failures.csv
             names = {f.name for f in self.disc.frames} | {s.name for s in self.disc.skipped}
-            self.detections, info = read_detections(Path(opts.detections), names)
+            self.detections, info = read_detections(Path(opts.detections), names, opts.detections_label)
             self.det_sha = sha256_file(Path(opts.detections))
             # a COCO file lists the images its tool looked at, with their sizes (None: a CSV)
             self.det_sizes = info.get(IMAGE_SIZES)

@@ -348,6 +348,33 @@ def test_a_coco_file_for_other_image_sizes_or_without_a_frame(folder):
     assert list(pd.read_csv(out / "frames.csv")["frame"]) == ["f1"]
 
 
+def test_a_coco_file_of_several_categories_needs_the_stalks_label(folder):
+    inp, coco, out = folder
+    data = json.loads(coco.read_text())
+    assert invoke("width", inp, "-d", coco, "-o", out, "-q").exit_code == 0
+    plain = pd.read_csv(out / "stalks.csv")
+    cat = data["categories"][0]
+    data["categories"].append({"id": 7, "name": "leaf"})
+    leaf = dict(data["annotations"][0], id=999, category_id=7, bbox=[10, 10, 50, 30])
+    leaf.pop("segmentation", None)
+    data["annotations"].append(leaf)
+    mixed = inp.parent / "mixed.json"
+    mixed.write_text(json.dumps(data))
+    r = invoke("width", inp, "-d", mixed, "-o", inp.parent / "o1", "-q")
+    assert r.exit_code == 2 and r.output == (f"phenocli: {mixed}: labels objects of 2 categories (leaf, {cat['name']}): "
+                                             "give the stalks' with --label NAME\n")
+    for label in (cat["name"], cat["name"][:2] + "*"):
+        r = invoke("width", inp, "-d", mixed, "--label", label, "-o", inp.parent / f"o_{len(label)}", "-q")
+        assert r.exit_code == 0, r.output
+        got = pd.read_csv(inp.parent / f"o_{len(label)}" / "stalks.csv")
+        assert got[["frame", "width_mm"]].equals(plain[["frame", "width_mm"]])      # the leaf is not a stalk
+    r = invoke("width", inp, "-d", mixed, "--label", "Stalk_X", "-o", inp.parent / "o2", "-q")
+    assert r.exit_code == 2 and f"no category matches --label 'Stalk_X' (its annotations are of: leaf, {cat['name']})" in r.output
+    (inp.parent / "boxes.csv").write_text("frame,x1,y1,x2,y2\nf0,1,1,20,200\n")
+    r = invoke("width", inp, "-d", inp.parent / "boxes.csv", "--label", "stalk", "-o", inp.parent / "o3", "-q")
+    assert r.exit_code == 2 and "a CSV of boxes has no categories" in r.output
+
+
 def test_numeric_frame_names_keep_their_zeros(tmp_path):
     coco = write_input_folder(tmp_path / "in", frames=("0001", "0002", "0003"))
     r = invoke("width", tmp_path / "in", "-d", coco, "-o", tmp_path / "out", "-q")
