@@ -14,6 +14,7 @@ import numpy as np
 import pandas as pd
 
 from .detections import Detection
+from .errors import PhenoError
 from .inputs import frame_name_of
 from .metrics import box_iou, detection_metrics, pixel_counts, pixel_metrics
 from .stages.count import frame_intervals, on_stretches, seen_stretches
@@ -253,6 +254,43 @@ def _run_input_folder(run_dir: Path) -> Path | None:
     return Path(folder) if isinstance(folder, str) else None
 
 
+def _run_height_cm(run_dir: Path) -> float | None:
+    """The height (cm above the ground) a run measured widths at, from its run.json; None unknown."""
+    try:
+        stages = json.loads((run_dir / "run.json").read_text())["config"]["stages"]
+        return float(next(st["width"]["height_cm"] for st in stages if "width" in st))
+    except (OSError, ValueError, KeyError, TypeError, StopIteration):
+        return None
+
+
+def _truth_height_cm(truth_coco: Path, data: dict) -> float | None:
+    """The height (cm) the truth's diameter_mm were taken at: the COCO info's ``diameter_height_cm``,
+    else the ``measure_height_cm`` of a scene.json beside it (as ``phenocli synth`` writes); None unknown."""
+    info = data.get("info") if isinstance(data.get("info"), dict) else {}
+    try:
+        if info.get("diameter_height_cm") is not None:
+            return float(info["diameter_height_cm"])
+        return float(json.loads((Path(truth_coco).parent / "scene.json").read_text())["measure_height_cm"])
+    except (OSError, ValueError, KeyError, TypeError):
+        return None
+
+
+def _check_sizes(run_dir: Path, truth_coco: Path, data: dict) -> None:
+    """PhenoError when the truth labels the run's frames at another image size (every frame both
+    list): its boxes would match none of the run's, and the figures would read as a failed detector."""
+    try:
+        run_images = json.loads((run_dir / "detections.json").read_text())["images"]
+        ran = {frame_name_of(im["file_name"]): (im["width"], im["height"]) for im in run_images}
+    except (OSError, ValueError, KeyError, TypeError):
+        return
+    both = [(n, (im.get("width"), im.get("height")), ran[n]) for im in data["images"]
+            if (n := frame_name_of(im["file_name"])) in ran]
+    if both and all(t != r for _, t, r in both):
+        name, (tw, th), (rw, rh) = both[0]
+        raise PhenoError(Path(truth_coco), f"labels {name} at {tw}×{th}, the run's frames are {rw}×{rh}: is it the "
+                                           "truth of images at another size?")
+
+
 def evaluate_run(run_dir: Path, truth_coco: Path, row_csv: Path | None, out: Path) -> pd.DataFrame:
     """Compare a run's outputs with the truth and write OUT/metrics.csv, the per-item tables and PNG charts.
 
@@ -282,6 +320,7 @@ def evaluate_run(run_dir: Path, truth_coco: Path, row_csv: Path | None, out: Pat
         raise PhenoError(run_dir, f"not a phenocli run folder: no detections.json or stalks.csv{what}")
     # every input checked, and every figure made, before anything in OUT is removed or written
     data = check_truth_coco(truth_coco)
+    _check_sizes(run_dir, truth_coco, data)
     truth_row = read_truth_row(row_csv) if row_csv is not None else None
     check_out_folder(out)
     inputs = [Path(truth_coco)] + ([Path(row_csv)] if row_csv is not None else []) + [
@@ -335,6 +374,10 @@ def evaluate_run(run_dir: Path, truth_coco: Path, row_csv: Path | None, out: Pat
                  ("width_bias", summ["bias_mm"], "mm"), ("width_n_measured", summ["n_measured"], ""),
                  ("width_n_matched", len(errs), "")]
         files["width_errors.csv"] = errs
+        run_h, truth_h = _run_height_cm(run_dir), _truth_height_cm(truth_coco, data)
+        if run_h is not None and truth_h is not None and abs(run_h - truth_h) > 0.5:
+            notes.append(f"the run measured at {run_h:g} cm above the ground, the truth's diameters are at "
+                         f"{truth_h:g} cm: the width errors include the stalks' taper between the two")
         if "diameter_mm" in tb.columns and tb["diameter_mm"].notna().any():
             scored = ok[ok["true_mm"].notna()]
             files["width_scatter.png"] = scatter_vs_truth(scored["true_mm"], scored["width_mm"], "stalk width", "mm")
@@ -371,6 +414,7 @@ def evaluate_run(run_dir: Path, truth_coco: Path, row_csv: Path | None, out: Pat
         "truth": str(truth_coco), "truth_sha256": sha256_file(Path(truth_coco)),
         "row": str(row_csv) if row_csv is not None else None,
         "row_sha256": sha256_file(Path(row_csv)) if row_csv is not None else None,
+        "run_height_cm": _run_height_cm(run_dir), "truth_height_cm": _truth_height_cm(truth_coco, data),
         "match_iou": 0.5, "det_score_threshold": 0.5,   # detection_figures and width_errors as called above
         "frames_scored": len(truth), "notes": notes,
     }

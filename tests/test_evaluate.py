@@ -321,3 +321,28 @@ def test_evaluate_names_a_missing_run_folder_and_a_stems_run_and_says_what_it_wr
     said = r.output.strip().splitlines()[-1]
     assert said == f"wrote metrics.csv, width_errors.csv, evaluation.json to {tmp_path / 'ev'}"
     assert sorted(p.name for p in (tmp_path / "ev").iterdir()) == ["evaluation.json", "metrics.csv", "width_errors.csv"]
+
+
+def test_evaluate_notes_another_measuring_height_and_refuses_truth_at_another_size(tmp_path):
+    from typer.testing import CliRunner
+
+    from constructed import write_input_folder
+    from phenocli.cli import app
+    coco = write_input_folder(tmp_path / "in")
+    r = CliRunner().invoke(app, ["count", str(tmp_path / "in"), "-d", str(coco), "-o", str(tmp_path / "out"), "-q",
+                                 "--set", "width.height_cm=25"])
+    assert r.exit_code == 0, r.output
+    data = json.loads(coco.read_text())
+    data["info"] = {"diameter_height_cm": 30.48}
+    (tmp_path / "truth.json").write_text(json.dumps(data))
+    metrics = evaluate_run(tmp_path / "out", tmp_path / "truth.json", None, tmp_path / "ev")
+    assert ("the run measured at 25 cm above the ground, the truth's diameters are at 30.48 cm: the width errors "
+            "include the stalks' taper between the two") in metrics.attrs["notes"]
+    prov = json.loads((tmp_path / "ev" / "evaluation.json").read_text())
+    assert (prov["run_height_cm"], prov["truth_height_cm"]) == (25.0, 30.48)
+    for im in data["images"]:
+        im["width"], im["height"] = im["width"] // 2, im["height"] // 2
+    (tmp_path / "half.json").write_text(json.dumps(data))
+    r = CliRunner().invoke(app, ["evaluate", str(tmp_path / "out"), "--truth", str(tmp_path / "half.json")])
+    assert r.exit_code == 2 and r.output == (f"phenocli: {tmp_path / 'half.json'}: labels f0 at 320×300, the run's "
+                                             "frames are 640×600: is it the truth of images at another size?\n")
