@@ -569,8 +569,20 @@ def test_resume_refuses_other_data_and_names_only_what_the_call_changed(tmp_path
     assert any("an earlier run's checkpoint) is replaced at the end of this run's first epoch" in m for m in msgs)
     # ... and resuming that checkpoint with the new data is refused: the weights would be labelled as
     # trained on images they never saw
-    with pytest.raises(PhenoError, match=r"a.pt.ckpt: holds a run on other images \(.*scene\) than --data gives"):
+    with pytest.raises(PhenoError, match=r"a.pt.ckpt: holds a run on other images \(.*scene\) than --data gives"
+                                         r".*start a new run from its weights with --init .*a\.pt$"):
         T.train_segmenter(other, tmp_path / "a.pt", epochs=3, resume=tmp_path / "a.pt.ckpt", **kw)
+    # mask PNGs that the checkpoint's label settings cannot read are refused as other data, not
+    # as a colour to give (which this call may well give)
+    img = np.zeros((H, W, 3), np.uint8)
+    mask = np.zeros((H, W, 3), np.uint8)
+    mask[5:90, 10:20] = (128, 0, 0)
+    mask[40:44, 20:60] = (0, 128, 0)
+    write_png(tmp_path / "pngs" / "images" / "t1.jpg", img)
+    write_png(tmp_path / "pngs" / "masks" / "t1.png", mask)
+    with pytest.raises(PhenoError, match=r"a.pt.ckpt: holds a run on other images"):
+        T.train_segmenter(tmp_path / "pngs", tmp_path / "a.pt", epochs=3, resume=tmp_path / "a.pt.ckpt",
+                          colour="128,0,0", **kw)
     # resuming with its own data and the batch size left out: nothing said about the batch size
     msgs.clear()
     T.train_segmenter(data, tmp_path / "a.pt", epochs=2, resume=tmp_path / "a.pt.ckpt", **kw)

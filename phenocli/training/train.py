@@ -303,9 +303,15 @@ def _train(kind: str, data, out, *, epochs, batch_size, lr, device, resume, val_
         raise PhenoError(None, f"workers must be >= 0 (0: load data in the training process), got {workers}")
 
     # data
-    ds = find_records(data, label=settings["label"], colour=settings["colour"], tolerance=settings["tolerance"],
-                      min_area=settings["min_area"], merge_gap=settings.get("merge_gap", 0),
-                      crowd=settings.get("crowd", False))
+    try:
+        ds = find_records(data, label=settings["label"], colour=settings["colour"], tolerance=settings["tolerance"],
+                          min_area=settings["min_area"], merge_gap=settings.get("merge_gap", 0),
+                          crowd=settings.get("crowd", False))
+    except PhenoError:
+        # the checkpoint's label settings failing on other folders than its run's: say that first
+        if ckpt is not None and ckpt.get("data") and set(ckpt["data"]) != set(_data_paths(data)):
+            raise _other_data(resume, ckpt) from None
+        raise
     for note in ds.notes:
         log(f"note: {note}")
     check_records(ds.records, progress)
@@ -373,9 +379,7 @@ def _train(kind: str, data, out, *, epochs, batch_size, lr, device, resume, val_
         if other:
             # weights trained on one set and labelled as trained on another would mislead: a new run
             # on other data starts from these weights with --init instead
-            on = f" ({', '.join(ckpt['data'])})" if ckpt.get("data") else ""
-            raise PhenoError(resume, f"holds a run on other images{on} than --data gives: resume it with its own "
-                                     f"data, or start a new run from its weights with --init {out}")
+            raise _other_data(resume, ckpt)
         if start >= epochs:   # a finished run: its model (the last epoch's, or the best) is written as it is
             log(f"{resume}: its run has done {start} of {epochs} epoch(s), so nothing is trained (--epochs N, more "
                 f"than {start}, trains on); {out} is written from it (kept: {keep})")
@@ -529,6 +533,16 @@ def _train(kind: str, data, out, *, epochs, batch_size, lr, device, resume, val_
             "kept_epoch": None if kept_epoch is None else kept_epoch + 1,
             "epochs_run": last + 1, "weights": str(out), "checkpoint": str(ckpt_path), "sha256": sha,
             "train_images": len(train_recs), "val_images": len(val_recs), "history": history}
+
+
+def _other_data(resume: Path, ckpt: dict) -> PhenoError:
+    """The refusal of a checkpoint whose run trained on other images than this call's --data."""
+    on = f" ({', '.join(ckpt['data'])})" if ckpt.get("data") else ""
+    weights = Path(str(resume)[: -len(".ckpt")]) if str(resume).endswith(".ckpt") else None
+    start = (f"--init {weights}" if weights is not None and weights.is_file()
+             else "--init and the weights file its run wrote")
+    return PhenoError(resume, f"holds a run on other images{on} than --data gives: resume it with its own data, "
+                              f"or start a new run from its weights with {start}")
 
 
 def _data_paths(data) -> list[str]:
