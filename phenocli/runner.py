@@ -142,6 +142,7 @@ class Run:
             self.calib = load_calibration(calib_path)
         self._check_image_size()
         self._check_depth_unit()
+        self._check_swapped()
         passed_over = unused_calibrations(calib_path, self.calib)
         if passed_over:
             self._warn(f"{calib_path}: using {' + '.join(p.name for p in self.calib.files)}; "
@@ -286,6 +287,29 @@ class Run:
                 why = " (a RealSense D405 stores 0.1 mm units)" if better == 0.1 else ""
                 raise PhenoError(frame.depth, f"its depths fit the stereo pair at {better:g} mm a stored unit, not at "
                                               f"the {unit:g} mm set: {how}{why}")
+            return
+
+    def _check_swapped(self, tries: int = 5) -> None:
+        """Left and right images swapped (the folders, or the topics) are a fatal error, found before
+        any work: the pair then matches far better with both images mirrored
+        (:func:`phenocli.stages.disparity.matched_fractions`), and its widths and depths would be
+        nonsense reported as ok. The first frame the disparity stage would match is looked at; one
+        that cannot be read is passed over for the next, up to ``tries``."""
+        params = self.pipeline.params("disparity")
+        if params is None:
+            return
+        for frame in [f for f in self.disc.frames if f.disparity is None and f.depth is None][:tries]:
+            try:
+                left, right = load_pair(frame, self.calib)
+            except PhenoError:
+                continue
+            if left.shape != right.shape:
+                continue
+            given, mirrored = disparity_stage.matched_fractions(left, right, params)
+            if mirrored >= 0.3 and mirrored > 2 * given:
+                raise PhenoError(frame.left, f"the stereo pair matches far better with left and right swapped "
+                                             f"({mirrored:.0%} of pixels against {given:.0%}): are the left/ and "
+                                             "right/ images (or the bag's --left/--right topics) swapped?")
             return
 
     def _check_image_size(self, tries: int = 5) -> None:

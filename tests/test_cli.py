@@ -348,6 +348,21 @@ def test_a_coco_file_for_other_image_sizes_or_without_a_frame(folder):
     assert list(pd.read_csv(out / "frames.csv")["frame"]) == ["f1"]
 
 
+def test_swapped_left_and_right_images_are_refused_before_any_work(tmp_path):
+    from phenocli.synth import write_scene
+    scene = tmp_path / "scene"
+    write_scene(scene, frames=2, seed=3, width=320, height=240)
+    assert invoke("disparity", scene, "-o", tmp_path / "ok", "-q", "--dry-run").exit_code == 0
+    (scene / "left").rename(scene / "l")
+    (scene / "right").rename(scene / "left")
+    (scene / "l").rename(scene / "right")
+    r = invoke("disparity", scene, "-o", tmp_path / "out", "-q")
+    assert r.exit_code == 2 and not (tmp_path / "out").exists()
+    assert r.output.startswith(f"phenocli: {scene / 'left' / 'frame_0000.png'}: the stereo pair matches far better "
+                               "with left and right swapped (")
+    assert r.output.rstrip().endswith("are the left/ and right/ images (or the bag's --left/--right topics) swapped?")
+
+
 def test_a_coco_file_of_several_categories_needs_the_stalks_label(folder):
     inp, coco, out = folder
     data = json.loads(coco.read_text())

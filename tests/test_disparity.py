@@ -375,3 +375,24 @@ def test_the_depth_unit_that_fits_the_stereo_pair_is_found():
     rng = np.random.default_rng(3)
     noise = [rng.integers(0, 256, raw.shape, dtype=np.uint8) for _ in range(2)]
     assert better_depth_unit(depth_unit_errors(*noise, raw, CAM.fx, CAM.baseline_m), 1.0) is None
+
+
+def test_a_pair_matches_far_better_the_right_way_round():
+    from phenocli.stages.disparity import matched_fractions
+    left, right, _ = plane_pair(240, 320, a=20.0, seed=3)
+    given, mirrored = matched_fractions(left, right, {"num_disparities": 64}, scale=0.5)
+    assert given > 0.8 and mirrored < 0.3
+    given, mirrored = matched_fractions(right, left, {"num_disparities": 64}, scale=0.5)   # swapped
+    assert mirrored > 0.8 and given < 0.3
+
+
+@pytest.mark.skipif(not IUHM.is_dir(), reason=f"IUHM stereo data not found at {IUHM}")
+def test_real_pairs_are_not_taken_for_swapped_ones_and_their_swaps_are():
+    import benchmarks.disparity_iuhm as bench
+    from phenocli.stages.disparity import matched_fractions
+    for name in ("000", "060", "119"):
+        left, right, _ = bench.load_frame(name, IUHM)
+        given, mirrored = matched_fractions(left, right)
+        assert not (mirrored >= 0.3 and mirrored > 2 * given), (name, given, mirrored)
+        given, mirrored = matched_fractions(right, left)
+        assert mirrored >= 0.3 and mirrored > 2 * given, (name, given, mirrored)
