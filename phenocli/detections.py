@@ -9,15 +9,13 @@ COCO: ``images`` give ``file_name`` (resolved to a frame by its stem, so ``left/
 from __future__ import annotations
 
 import json
-import warnings
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-import pandas as pd
 
 from .errors import FrameError, PhenoError
-from .inputs import frame_name_of
+from .inputs import read_table, frame_name_of
 
 
 @dataclass
@@ -253,14 +251,9 @@ def _lean(value, path: Path, ann_id) -> int | None:
 
 
 def _load_csv(path: Path, known: set[str]) -> dict[str, list[Detection]]:
-    try:
-        # header names as written ("frame, x1, y1"), and no row's trailing comma taken for an index
-        with warnings.catch_warnings():   # a trailing comma's empty field is dropped: say nothing of it
-            warnings.simplefilter("ignore", pd.errors.ParserWarning)
-            table = pd.read_csv(path, dtype=str, keep_default_na=False, skipinitialspace=True, index_col=False)
-        table.columns = [str(c).strip() for c in table.columns]
-    except Exception as exc:
-        raise PhenoError(path, f"cannot read CSV: {str(exc).splitlines()[0]}") from None
+    # as frames.csv is read: spaces after commas, trailing commas, blank lines, Excel's semicolons
+    # with decimal commas, and a row with too many fields named by its line
+    table = read_table(path)
     missing = [c for c in ("frame", "x1", "y1", "x2", "y2") if c not in table.columns]
     if missing:
         raise PhenoError(path, f"missing column(s) {', '.join(missing)}")
@@ -269,8 +262,8 @@ def _load_csv(path: Path, known: set[str]) -> dict[str, list[Detection]]:
     if unknown:
         raise PhenoError(path, f"names image '{unknown[0]}' that is not in the input folder")
     out: dict[str, list[Detection]] = {}
-    for k, (name, row) in enumerate(zip(names, table.to_dict("records"))):
-        line = f"line {k + 2}"
+    for k, (name, row, at) in enumerate(zip(names, table.to_dict("records"), table.attrs["lines"])):
+        line = f"line {at}"
         x1, y1, x2, y2 = (_number(row[c], c, path, line) for c in ("x1", "y1", "x2", "y2"))
         if x2 <= x1 or y2 <= y1:
             raise PhenoError(path, f"annotation {line}: needs x2 > x1 and y2 > y1")

@@ -71,7 +71,7 @@ def frame_name_of(file_name: str) -> str:
     return name[:-5] if name.lower().endswith("_left") else name
 
 
-def _read_table(path: Path) -> pd.DataFrame:
+def read_table(path: Path) -> pd.DataFrame:
     """A CSV with every column read as text first, so frame names like 0001 keep their zeros.
 
     Headers and cells may have spaces after the commas; a semicolon-separated file with decimal
@@ -285,7 +285,7 @@ def positions_from_latlon(lat: np.ndarray, lon: np.ndarray) -> np.ndarray:
 
 def read_frame_positions(path: Path) -> dict[str, float]:
     """Return {frame name: position along the row in metres} from frames.csv."""
-    table = _read_table(path)
+    table = read_table(path)
     if "frame" not in table.columns:
         raise PhenoError(path, f"missing column 'frame' (has {', '.join(map(str, table.columns))})")
     names = table["frame"].map(frame_name_of)
@@ -315,7 +315,7 @@ def read_frame_positions(path: Path) -> dict[str, float]:
 
 def read_plots(path: Path) -> pd.DataFrame:
     """Return plots.csv as a table with plot_id (str), start_m, end_m (float, start < end, no overlaps)."""
-    table = _read_table(path)
+    table = read_table(path)
     missing = [c for c in ("plot_id", "start_m", "end_m") if c not in table.columns]
     if missing:
         raise PhenoError(path, f"missing column(s) {', '.join(missing)}")

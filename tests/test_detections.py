@@ -141,3 +141,13 @@ def test_area_of_a_compressed_rle_mask(tmp_path):
     counts = compress_counts(encode_rle(m)["counts"])
     det = Detection(1, 4, 3, 11, 9, 1.0, rle={"size": [20, 30], "counts": counts})
     assert to_annotation(det, 1, 1)["area"] == 42
+
+
+def test_a_boxes_csv_as_excel_writes_it_in_europe(tmp_path):
+    p = tmp_path / "boxes.csv"
+    p.write_text("frame;x1;y1;x2;y2;score\nf1;1,5;2;10;40;0,75\n\nf1;20;2;30;40;\n")
+    dets = load_detections(p, {"f1"})["f1"]
+    assert [(d.x1, d.y1, d.x2, d.y2, d.score) for d in dets] == [(1.5, 2, 10, 40, 0.75), (20, 2, 30, 40, 1.0)]
+    p.write_text("frame,x1,y1,x2,y2\nf1,1,2,10,40\nf1,1,2,10,40,7\n")
+    with pytest.raises(PhenoError, match="line 3 \\(frame f1\\) has 6 fields but the header has 5"):
+        load_detections(p, {"f1"})
