@@ -181,6 +181,9 @@ class Run:
                            + " and this run " + ("uses them as they are" if self._images_seen() == "as-is" else
                                                  "rectifies them") + ": the boxes may be off their stalks")
         self.models: dict[str, tuple] = {}  # kind -> (model, info), loaded before any work
+        if self.detections is not None and (pipeline.params("detect") or {}).get("weights"):
+            self._warn(f"{pipeline.params('detect')['weights']}: detector weights not used, since the boxes come "
+                       f"from {opts.detections}")
         if pipeline.params("detect") is not None and self.detections is None:
             p = pipeline.params("detect")
             self.models["detector"] = detect_stage.load_model(p["weights"], "detector", p["threads"])
@@ -190,6 +193,9 @@ class Run:
             boxes_only = self.detections is None or any(not d.has_mask for dl in self.detections.values() for d in dl)
             if boxes_only or not p["keep_existing"]:
                 self.models["segmenter"] = segment_stage.load_model(p["weights"], "segmenter", p["threads"])
+            elif p.get("weights"):
+                self._warn(f"{p['weights']}: segmenter weights not used, since every box of {opts.detections} has "
+                           "its mask and segment.keep_existing is true")
         # positions and plots are the count's: a run without it does not read them (a photo folder
         # may hold a frames.csv of its own kind)
         counts = pipeline.params("count") is not None

@@ -348,6 +348,17 @@ def test_a_coco_file_for_other_image_sizes_or_without_a_frame(folder):
     assert list(pd.read_csv(out / "frames.csv")["frame"]) == ["f1"]
 
 
+def test_weights_a_run_does_not_use_are_named_in_a_warning(folder):
+    inp, coco, out = folder
+    r = invoke("width", inp, "-d", coco, "-o", out, "-q", "--detector", "weights/detector.pt", "--set",
+               "segment.keep_existing=true", "--segmenter", "weights/segmenter.pt")
+    assert r.exit_code == 0, r.output
+    warnings = json.loads((out / "run.json").read_text())["result"]["warnings"]
+    assert f"weights/detector.pt: detector weights not used, since the boxes come from {coco}" in warnings
+    assert (f"weights/segmenter.pt: segmenter weights not used, since every box of {coco} has its mask and "
+            "segment.keep_existing is true") in warnings
+
+
 def test_swapped_left_and_right_images_are_refused_before_any_work(tmp_path):
     from phenocli.synth import write_scene
     scene = tmp_path / "scene"

@@ -567,6 +567,7 @@ def test_resume_refuses_other_data_and_names_only_what_the_call_changed(tmp_path
     with pytest.raises(KeyboardInterrupt):
         T.train_segmenter(other, tmp_path / "a.pt", epochs=3, batch_size=1, **{**kw, "log": interrupt})
     assert any("an earlier run's checkpoint) is replaced at the end of this run's first epoch" in m for m in msgs)
+    assert any(m == f"note: {tmp_path / 'a.pt'} exists and is replaced by this run's weights when it ends" for m in msgs)
     # ... and resuming that checkpoint with the new data is refused: the weights would be labelled as
     # trained on images they never saw
     with pytest.raises(PhenoError, match=r"a.pt.ckpt: holds a run on other images \(.*scene\) than --data gives"

@@ -285,6 +285,8 @@ def _train(kind: str, data, out, *, epochs, batch_size, lr, device, resume, val_
             log(f"resuming: using the checkpoint's {', '.join(differ)} (they differ from this call's)")
     elif ckpt_path.is_file():
         log(f"note: {ckpt_path} (an earlier run's checkpoint) is replaced at the end of this run's first epoch")
+    if out.is_file():
+        log(f"note: {out} exists and is replaced by this run's weights when it ends")
 
     if kind == "detector":
         s_opt, s_lr, s_wd = "sgd", 0.0025 * settings["batch_size"], 1e-4
