@@ -35,6 +35,9 @@ def draw_overlay(image: np.ndarray, detections, masks, stalks: pd.DataFrame) -> 
             org = (int(row.axis_x2) + 6, int(row.axis_y2) + 5)
         else:
             org = (int(det.x1), int(0.5 * (det.y1 + det.y2)))
+        # kept inside the image: a label beside a stalk at the right edge would be cut off
+        (tw, th), base = cv2.getTextSize(label, cv2.FONT_HERSHEY_SIMPLEX, scale, thick + 2)
+        org = (int(min(max(org[0], 0), out.shape[1] - tw - 2)), int(min(max(org[1], th + 2), out.shape[0] - base - 2)))
         cv2.putText(out, label, org, cv2.FONT_HERSHEY_SIMPLEX, scale, (0, 0, 0), thick + 2, cv2.LINE_AA)
         cv2.putText(out, label, org, cv2.FONT_HERSHEY_SIMPLEX, scale, colour, thick, cv2.LINE_AA)
     return out

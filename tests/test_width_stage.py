@@ -219,3 +219,25 @@ def test_a_band_thinner_than_the_stalk_is_wide_still_gives_its_width(tol):
     assert row["status"] == "ok"
     assert row["width_mm"] == pytest.approx(20.0 if tol < 1 else 25.0, abs=0.8)
     assert row["height_cm"] == pytest.approx(30.48, abs=1.5)
+
+
+def test_an_overlay_label_beside_a_stalk_at_the_right_edge_is_drawn_whole():
+    import cv2
+    import pandas as pd
+
+    from phenocli.detections import Detection
+    from phenocli.overlays import draw_overlay
+
+    def label_pixels(x0: int) -> int:
+        """Green label pixels drawn for a stalk box at x0..x0+18 (the box's own lines left out)."""
+        img = np.zeros((200, 400, 3), np.uint8)
+        row = pd.DataFrame([{"status": "ok", "width_mm": 12.3, "axis_x1": x0 + 1.0, "axis_y1": 100.0,
+                             "axis_x2": x0 + 17.0, "axis_y2": 100.0}])
+        out = draw_overlay(img, [Detection(0, x0, 20, x0 + 18, 180, 1.0)], [None], row)
+        green = (out[..., 1] > 60) & (out[..., 1] > out[..., 2])
+        box = np.zeros((200, 400), np.uint8)
+        cv2.rectangle(box, (x0, 20), (x0 + 17, 179), 1, 3)
+        return int((green & (box == 0)).sum())
+
+    # beside a stalk at the right edge it is moved in, not cut off at the image's edge
+    assert label_pixels(380) >= 0.8 * label_pixels(100) > 50     # (it was 0: drawn past the edge)
