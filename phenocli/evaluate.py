@@ -316,7 +316,9 @@ def evaluate_run(run_dir: Path, truth_coco: Path, row_csv: Path | None, out: Pat
         raise PhenoError(run_dir, "run folder does not exist" if not run_dir.exists() else "is a file, not a run folder")
     if not (run_dir / "detections.json").exists() and not stalks_path.exists():
         what = (" (it is a `phenocli stems` run: score stems with `phenocli stems --truth`)"
-                if (run_dir / "stems.csv").exists() else "")
+                if (run_dir / "stems.csv").exists() else
+                " (a run into it has not finished: run it again to finish, and then evaluate)"
+                if (run_dir / ".phenocli" / "state.json").exists() else "")
         raise PhenoError(run_dir, f"not a phenocli run folder: no detections.json or stalks.csv{what}")
     # every input checked, and every figure made, before anything in OUT is removed or written
     data = check_truth_coco(truth_coco)

@@ -309,6 +309,10 @@ def test_evaluate_names_a_missing_run_folder_and_a_stems_run_and_says_what_it_wr
     (tmp_path / "st" / "stems.csv").write_text("frame\n")
     r = CliRunner().invoke(app, ["evaluate", str(tmp_path / "st"), "--truth", str(coco)])
     assert r.exit_code == 2 and "it is a `phenocli stems` run: score stems with `phenocli stems --truth`" in r.output
+    (tmp_path / "cut" / ".phenocli").mkdir(parents=True)
+    (tmp_path / "cut" / ".phenocli" / "state.json").write_text("{}")        # a run stopped before its reports
+    r = CliRunner().invoke(app, ["evaluate", str(tmp_path / "cut"), "--truth", str(coco)])
+    assert r.exit_code == 2 and "a run into it has not finished: run it again to finish, and then evaluate" in r.output
     r = CliRunner().invoke(app, ["width", str(tmp_path / "in"), "-d", str(coco), "-o", str(tmp_path / "out"), "-q"])
     assert r.exit_code == 0, r.output
     nodiam = json.loads(coco.read_text())
