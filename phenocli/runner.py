@@ -677,6 +677,8 @@ class Run:
         ] + [{"frame": "", "stage": "extract", "file": f, "problem": p} for f, p in self.opts.source_problems],
             columns=FAILURE_COLUMNS)
         atomic_write_csv(fail, self.out / "failures.csv")
+        if len(fail):
+            self.result.outputs.append(self.out / "failures.csv")
         listing = [p for f in frames for p in (f.left, f.right, f.disparity, f.depth) if p is not None]
         # paths as absolute ones: a cron job's working folder is not recorded, and provenance must
         # find the files again (the hashes say whether they are still the same)
@@ -710,6 +712,7 @@ class Run:
         self.result.skipped_inputs = len(self.disc.skipped)
         self.result.source_problems = len(self.opts.source_problems)
         atomic_write_json(prov, self.out / "run.json")
+        self.result.outputs.append(self.out / "run.json")
         return self.result
 
     def _dry_disparity(self, f: Frame) -> str:
@@ -720,7 +723,7 @@ class Run:
         if f.disparity or f.depth:
             return "disparity from input"
         if self.pipeline.params("disparity") is not None:
-            return "disparity computed"
+            return "disparity computed" if not self._is_done("disparity", f) else "disparity of an earlier run"
         if self._disparity_out(f).exists():
             return "disparity cached by an earlier run (used if made from these images and calibration)"
         return "no disparity: will fail (no disparity/ or depth/ file, and no disparity stage)"
@@ -732,10 +735,17 @@ class Run:
         self.state = self._load_state()
         per_frame = [n for n, _ in self.pipeline.stages if n in PER_FRAME]
         for f in self.disc.frames:
-            done = per_frame and all(self._is_done(n, f) for n in per_frame)
+            finished = {n for n in per_frame if self._is_done(n, f)}
+            done = per_frame and len(finished) == len(per_frame)
             src = self._dry_disparity(f)
             dets = "" if self.detections is None else f"{len(self.detections.get(f.name, []))} detection(s)"
-            what = ", ".join(x for x in (src, dets) if x)
+            # after a settings change: which stages' outputs stay (a new width height keeps the masks)
+            # (the disparity's and a detections file's own source are said beside)
+            kept = [n for n in per_frame if n in finished and n != "disparity"
+                    and not (n == "detect" and self.detections is not None)]
+            redo = [n for n in per_frame if n not in finished]
+            stages = f"{', '.join(redo)} (reusing {', '.join(kept)})" if kept and not done else ""
+            what = ", ".join(x for x in (stages, src, dets) if x)
             lines.append(f"  {'skip (done)' if done else 'process'}  {f.name}" + (f"  [{what}]" if what else ""))
         for s in self.disc.skipped:
             lines.append(f"  skip  {s.path}: {s.reason}")

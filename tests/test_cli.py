@@ -74,6 +74,7 @@ def test_one_bad_frame_is_recorded_and_the_batch_goes_on(folder):
     cv2.imwrite(str(inp / "right" / "f2.png"), np.zeros((10, 10, 3), np.uint8))
     r = invoke("width", inp, "-d", coco, "-o", out, "-q")
     assert r.exit_code == 1
+    assert f"wrote {out / 'failures.csv'}" in r.output and f"wrote {out / 'run.json'}" in r.output
     fail = pd.read_csv(out / "failures.csv")
     by = dict(zip(fail["frame"], fail["problem"]))
     assert "cannot read image" in by["f1"] and fail.loc[fail["frame"] == "f1", "file"].iloc[0].endswith("left/f1.png")
@@ -303,6 +304,15 @@ def test_disparity_stage_on_its_own_and_its_rerun(tmp_path):
     assert np.median(np.abs(d[ok] - truth[ok])) < 0.5
     r = invoke("disparity", scene, "-o", out, "-q", "--set", "disparity.num_disparities=64")
     assert "0 frame(s) processed, 2 already done" in r.output
+    # after the disparity, a width run's dry run says the disparity is reused (an exact truth COCO
+    # gives the boxes), and after that run, a new height keeps everything but the widths
+    coco = scene / "truth" / "coco.json"
+    args = ("width", scene, "-d", coco, "-o", out, "--set", "disparity.num_disparities=64")
+    r = invoke(*args, "--dry-run")
+    assert "process  frame_0000  [disparity of an earlier run, 9 detection(s)]" in r.output, r.output
+    assert invoke(*args, "-q").exit_code == 0
+    r = invoke(*args, "--height-cm", "25", "--dry-run")
+    assert "process  frame_0000  [width (reusing segment), disparity of an earlier run, 9 detection(s)]" in r.output, r.output
 
 
 # ---- regressions: inputs a field drive really holds ------------------------------------------------
