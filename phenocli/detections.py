@@ -170,7 +170,8 @@ def _stalk_categories(data: dict, path: Path, label: str | None) -> set | None:
             raise PhenoError(path, f"labels objects of {len(used)} categories ({', '.join(names)}): give the stalks' "
                                    f"with --label NAME")
         return None
-    keep = {c for c in used if fnmatchcase(cats.get(c, str(c)), label)}
+    # the declared categories too: a drive with no stalk annotated (an empty detect run) has none in use
+    keep = {c for c in set(used) | set(cats) if fnmatchcase(cats.get(c, str(c)), label)}
     if not keep:
         raise PhenoError(path, f"no category matches --label {label!r} (its annotations are of: {', '.join(names) or 'none'})")
     return keep

@@ -74,6 +74,25 @@ class RunResult:
         return 1 if self.failures or self.skipped_inputs or self.source_problems else 0
 
 
+def check_out_is_a_runs(out: Path) -> None:
+    """PhenoError unless what a run writes, replaces or removes in ``out`` (its reports and
+    per-frame folders) is absent or was written by phenocli, whose state file
+    (OUT/.phenocli/state.json) marks the folder as a run's: another frame folder's frames.csv, or a
+    truth folder's stalks.csv, are never overwritten."""
+    out = Path(out)
+    if (out / ".phenocli" / "state.json").is_file():
+        return
+    for name in OWNED_FILES:
+        if (out / name).is_file():
+            raise PhenoError(out / name, "not written by a phenocli run into this folder (no "
+                             ".phenocli/state.json), and the run would replace or remove it: give another --out")
+    for name in OWNED_FOLDERS:
+        d = out / name
+        if d.is_dir() and any(d.iterdir()):
+            raise PhenoError(d, "holds files not written by a phenocli run into this folder (no "
+                                ".phenocli/state.json), which the run would replace or remove: give another --out")
+
+
 def image_size(calib: StereoCalibration, frames: list[Frame]) -> tuple[int, int]:
     """(height, width) in pixels of the frames: the calibration's, else the first readable left
     image's; (0, 0) when neither is known."""
@@ -170,7 +189,9 @@ class Run:
             # frames skipped for a missing twin may be named too: they are already in failures.csv
             names = {f.name for f in self.disc.frames} | {s.name for s in self.disc.skipped}
             self.detections, info = read_detections(Path(opts.detections), names, opts.detections_label)
-            self.det_sha = sha256_file(Path(opts.detections))
+            # the label chooses which of the file's boxes are stalks: part of what the outputs come from
+            self.det_sha = sha256_file(Path(opts.detections)) + (f"|label {opts.detections_label}"
+                                                                 if opts.detections_label is not None else "")
             # a COCO file lists the images its tool looked at, with their sizes (None: a CSV)
             self.det_sizes = info.get(IMAGE_SIZES)
             self._check_detection_sizes()
@@ -225,26 +246,10 @@ class Run:
             "width": self.calib.sha256 + self.det_sha,
             "count": self.calib.sha256,
         })
-        self._check_ours()
+        check_out_is_a_runs(self.out)
         self.result = RunResult(frames=len(self.disc.frames))
         for file, problem in opts.source_problems:     # printed already, where they were found
             self.warnings.append(f"{file}: {problem}")
-
-    def _check_ours(self) -> None:
-        """PhenoError unless what a run writes, replaces or removes in OUT (its reports and per-frame
-        folders) is absent or was written by phenocli, whose state file marks the folder as its own:
-        another frame folder's frames.csv, or a truth folder's stalks.csv, are never overwritten."""
-        if self._state_path().is_file():
-            return
-        for name in OWNED_FILES:
-            if (self.out / name).is_file():
-                raise PhenoError(self.out / name, "not written by a phenocli run into this folder (no "
-                                 ".phenocli/state.json), and the run would replace or remove it: give another --out")
-        for name in OWNED_FOLDERS:
-            d = self.out / name
-            if d.is_dir() and any(d.iterdir()):
-                raise PhenoError(d, "holds files not written by a phenocli run into this folder (no "
-                                    ".phenocli/state.json), which the run would replace or remove: give another --out")
 
     def _images_seen(self) -> str:
         """What the networks see: 'as-is' (images used as they are, by a rectified calibration or by
@@ -537,6 +542,10 @@ class Run:
         stage = stages[0]
         try:
             pair = load_pair(frame, self.calib, left_only=not self.pipeline.reads_depth)
+            if self.detections is not None:     # a frame the file cannot serve fails before any matching
+                stage = next(n for n in stages if n in ("detect", "segment", "width"))
+                self._file_dets(frame, pair[0].shape[:2])
+                stage = stages[0]
             disparity, dets = None, None
             for stage in stages:
                 if stage == "disparity":
@@ -697,7 +706,8 @@ class Run:
                 "frames": len(frames),
                 "listing_sha256": sha256_listing(listing, self.disc.root),
                 "detections": str(Path(self.opts.detections).resolve()) if self.opts.detections else None,
-                "detections_sha256": self.det_sha or None,
+                "detections_sha256": (self.det_sha.split("|")[0] or None),
+                "detections_label": self.opts.detections_label,
                 "frames_csv_sha256": sha256_file(self.disc.frames_csv) if self.disc.frames_csv else None,
                 "plots_csv_sha256": sha256_file(self.disc.plots_csv) if self.disc.plots_csv else None,
             },
@@ -739,6 +749,8 @@ class Run:
             done = per_frame and len(finished) == len(per_frame)
             src = self._dry_disparity(f)
             dets = "" if self.detections is None else f"{len(self.detections.get(f.name, []))} detection(s)"
+            if self.det_sizes is not None and f.name not in self.det_sizes:
+                dets = "not in the detections file's images: will fail"
             # after a settings change: which stages' outputs stay (a new width height keeps the masks)
             # (the disparity's and a detections file's own source are said beside)
             kept = [n for n in per_frame if n in finished and n != "disparity"

@@ -835,3 +835,13 @@ def test_damage_met_only_by_the_positions_pass_is_reported(tmp_path, monkeypatch
     res = extract(p, tmp_path / "out", ExtractOptions(position="odometry"))
     assert res.frames == len(fr) and res.damage is None
     assert "odometry: reading /odom stopped, damaged storage (simulated): positions after it are missing" in res.notes
+
+
+def test_a_bag_is_not_extracted_into_a_folder_a_run_did_not_make(tmp_path):
+    p = write_stereo_bag(tmp_path / "a.bag", frames(2), storage="ros1", cameras=cameras())
+    other = tmp_path / "day2"
+    other.mkdir()
+    (other / "frames.csv").write_text("frame,position_m\nx,0\n")
+    r = CliRunner().invoke(app, ["disparity", str(p), "--out", str(other), "-q"])
+    assert r.exit_code == 2 and f"{other / 'frames.csv'}: not written by a phenocli run" in r.output
+    assert sorted(x.name for x in other.iterdir()) == ["frames.csv"]          # nothing extracted into it

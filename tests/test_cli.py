@@ -15,6 +15,7 @@ from constructed import write_input_folder
 from phenocli import __version__
 from phenocli.cli import app
 from phenocli.pipeline import shipped
+from phenocli.reports import sha256_file
 
 runner = CliRunner()
 
@@ -354,8 +355,10 @@ def test_a_coco_file_for_other_image_sizes_or_without_a_frame(folder):
     assert fail.loc["f0", "problem"] == "lists this frame at 320×600, the image the run sees is 640×600"
     assert fail.loc["f2", "problem"].startswith("does not list this frame in its images: the tool that made it did "
                                                 "not look at it")
-    assert fail.loc["f2", "file"] == str(inp.parent / "one.json")
+    assert fail.loc["f2", "file"] == str(inp.parent / "one.json") and fail.loc["f2", "stage"] == "detect"
     assert list(pd.read_csv(out / "frames.csv")["frame"]) == ["f1"]
+    r = invoke("width", inp, "-d", inp.parent / "one.json", "-o", out, "--dry-run")
+    assert "f2  [disparity from input, not in the detections file's images: will fail]" in r.output, r.output
 
 
 def test_weights_a_run_does_not_use_are_named_in_a_warning(folder):
@@ -404,6 +407,16 @@ def test_a_coco_file_of_several_categories_needs_the_stalks_label(folder):
         assert r.exit_code == 0, r.output
         got = pd.read_csv(inp.parent / f"o_{len(label)}" / "stalks.csv")
         assert got[["frame", "width_mm"]].equals(plain[["frame", "width_mm"]])      # the leaf is not a stalk
+    # another label is another run: the frames are redone, and run.json says which label it was
+    r = invoke("width", inp, "-d", mixed, "--label", "leaf", "-o", inp.parent / f"o_{len(cat['name'])}", "-q")
+    assert r.exit_code == 0 and "0 frame(s) processed" not in r.output, r.output
+    run = json.loads((inp.parent / f"o_{len(cat['name'])}" / "run.json").read_text())
+    assert run["inputs"]["detections_label"] == "leaf" and run["inputs"]["detections_sha256"] == sha256_file(mixed)
+    # a label the file declares but no annotation uses: no stalk, not an error (an empty drive)
+    only_leaves = dict(data, annotations=[leaf])
+    (inp.parent / "leaves.json").write_text(json.dumps(only_leaves))
+    r = invoke("width", inp, "-d", inp.parent / "leaves.json", "--label", cat["name"], "-o", inp.parent / "o4", "-q")
+    assert r.exit_code == 0 and len(pd.read_csv(inp.parent / "o4" / "stalks.csv")) == 0
     r = invoke("width", inp, "-d", mixed, "--label", "Stalk_X", "-o", inp.parent / "o2", "-q")
     assert r.exit_code == 2 and f"no category matches --label 'Stalk_X' (its annotations are of: leaf, {cat['name']})" in r.output
     (inp.parent / "boxes.csv").write_text("frame,x1,y1,x2,y2\nf0,1,1,20,200\n")

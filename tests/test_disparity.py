@@ -384,6 +384,10 @@ def test_a_pair_matches_far_better_the_right_way_round():
     assert given > 0.8 and mirrored < 0.3
     given, mirrored = matched_fractions(right, left, {"num_disparities": 64}, scale=0.5)   # swapped
     assert mirrored > 0.8 and given < 0.3
+    # a rig whose right rows sit 16 px lower, with its row_offset set: judged at that offset
+    lower = np.roll(right, 16, axis=0)
+    given, mirrored = matched_fractions(left, lower, {"num_disparities": 64, "row_offset": 16.0}, scale=0.5)
+    assert given > 0.7 and mirrored < 0.3
 
 
 @pytest.mark.skipif(not IUHM.is_dir(), reason=f"IUHM stereo data not found at {IUHM}")

@@ -18,6 +18,7 @@ from ..errors import PhenoError
 from ..reports import atomic_write_csv
 from .extract import ExtractOptions, ExtractResult, extract
 from .reader import is_bag
+from ..runner import check_out_is_a_runs
 
 
 def bag_inputs(path: Path) -> list[Path] | None:
@@ -71,6 +72,7 @@ def prepare_bags(bags: list[Path], out: Path, opts: ExtractOptions, single: bool
     for bag, name in zip(bags, run_names(bags)):
         run_out = out if single else out / name
         try:
+            check_out_is_a_runs(run_out)       # before the bag is extracted into it
             res = extract(bag, run_out / "frames", opts, log=log)
             if res.frames == 0:
                 raise PhenoError(bag, f"no stereo pairs extracted ({res.unmatched_left} left and "

@@ -422,7 +422,10 @@ def matched_fractions(left: np.ndarray, right: np.ndarray, params: dict | None =
     p = _merged(params)
     small = {**p, "num_disparities": max(16, int(round(p["num_disparities"] * scale / 16)) * 16),
              "min_disparity": int(round(p["min_disparity"] * scale)), "subpixel": False,
-             "block_size": max(3, (int(p["block_size"] * scale) // 2) * 2 + 1), "row_offset": 0.0}
+             "block_size": max(3, (int(p["block_size"] * scale) // 2) * 2 + 1),
+             # a rig's vertical offset at the same scale ('auto' is estimated on the small pair); mirroring
+             # keeps rows, so it holds for both
+             "row_offset": p["row_offset"] if p["row_offset"] == "auto" else float(p["row_offset"]) * scale}
     shrink = lambda im: cv2.resize(im, None, fx=scale, fy=scale, interpolation=cv2.INTER_AREA)
     given = compute_disparity(shrink(left), shrink(right), small)
     mirrored = compute_disparity(shrink(cv2.flip(left, 1)), shrink(cv2.flip(right, 1)), small)
