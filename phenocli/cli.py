@@ -420,11 +420,13 @@ def synth(out: Path = typer.Argument(..., help="Folder to write the scene into."
 def evaluate(run_dir: Path = typer.Argument(..., help="A phenocli output folder (stalks.csv, detections.json, plots.csv)."),
              truth: Path = typer.Option(..., "--truth", help="Ground truth COCO (boxes, masks, diameter_mm per annotation)."),
              row: Optional[Path] = typer.Option(None, "--row", help="The row's true stalks (row.csv: position_m) for counts."),
-             out: Optional[Path] = typer.Option(None, "--out", "-o", help="Where to write figures (default: RUN_DIR/evaluation)."),):
+             out: Optional[Path] = typer.Option(None, "--out", "-o", help="Where to write figures (default: RUN_DIR/evaluation)."),
+             label: Optional[str] = typer.Option(None, "--label", help="With truth of several categories: the "
+                                                 "stalks' category, or a shell pattern such as 'stalk*'.")):
     """Compare a run with ground truth: detection P/R/F1/AP50, mask IoU, width MAE/RMSE/bias, counts per plot and R²."""
     from .evaluate import evaluate_run
     try:
-        metrics = evaluate_run(run_dir, truth, row, out or run_dir / "evaluation")
+        metrics = evaluate_run(run_dir, truth, row, out or run_dir / "evaluation", label)
     except PhenoError as exc:
         _fatal(exc)
     for m in metrics.itertuples(index=False):

@@ -156,7 +156,7 @@ def _check_rle(seg: dict, path: Path, ann_id) -> None:
         raise PhenoError(path, f"annotation {ann_id}: RLE 'counts' do not describe a {size[0]}×{size[1]} mask")
 
 
-def _stalk_categories(data: dict, path: Path, label: str | None) -> set | None:
+def stalk_categories(data: dict, path: Path, label: str | None) -> set | None:
     """The category ids whose annotations are stalks: those ``label`` names (a name or a shell
     pattern), or None for all when the file's annotations are of one category (or none is named).
     PhenoError for several categories and no ``label``, or a ``label`` that names none: a leaf
@@ -201,7 +201,7 @@ def _load_coco(path: Path, known: set[str], label: str | None = None) -> tuple[d
         raise PhenoError(path, f"names image '{missing[0]}'{more} that is not in the input folder")
     if not isinstance(data["annotations"], list):
         raise PhenoError(path, "not a COCO file: 'annotations' is not a list")
-    stalks = _stalk_categories(data, path, label)
+    stalks = stalk_categories(data, path, label)
     out: dict[str, list[Detection]] = {n: [] for n in id_to_name.values()}
     for k, ann in enumerate(data["annotations"]):
         if not isinstance(ann, dict):
@@ -289,7 +289,7 @@ IMAGE_SIZES = "phenocli_image_sizes"
 
 def read_detections(path: Path, frame_names: set[str], label: str | None = None) -> tuple[dict[str, list[Detection]], dict]:
     """({frame name: detections}, the file's COCO ``info``, with its images' sizes under
-    IMAGE_SIZES; {} for a CSV). ``label``: a COCO file's stalk category (:func:`_stalk_categories`).
+    IMAGE_SIZES; {} for a CSV). ``label``: a COCO file's stalk category (:func:`stalk_categories`).
     Raises PhenoError for a bad file or one naming unknown images."""
     path = Path(path)
     if not path.is_file():

@@ -13,7 +13,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from .detections import Detection
+from .detections import Detection, stalk_categories
 from .errors import PhenoError
 from .inputs import frame_name_of
 from .metrics import box_iou, detection_metrics, pixel_counts, pixel_metrics
@@ -291,7 +291,8 @@ def _check_sizes(run_dir: Path, truth_coco: Path, data: dict) -> None:
                                            "truth of images at another size?")
 
 
-def evaluate_run(run_dir: Path, truth_coco: Path, row_csv: Path | None, out: Path) -> pd.DataFrame:
+def evaluate_run(run_dir: Path, truth_coco: Path, row_csv: Path | None, out: Path,
+                 label: str | None = None) -> pd.DataFrame:
     """Compare a run's outputs with the truth and write OUT/metrics.csv, the per-item tables and PNG charts.
 
     Returns the metrics in long format (metric, value, unit), with ``attrs["notes"]`` naming figures
@@ -322,6 +323,10 @@ def evaluate_run(run_dir: Path, truth_coco: Path, row_csv: Path | None, out: Pat
         raise PhenoError(run_dir, f"not a phenocli run folder: no detections.json or stalks.csv{what}")
     # every input checked, and every figure made, before anything in OUT is removed or written
     data = check_truth_coco(truth_coco)
+    # the truth's stalks: a labelled set with leaves beside them must not score leaves as missed stalks
+    keep = stalk_categories(data, Path(truth_coco), label)
+    if keep is not None:
+        data = {**data, "annotations": [a for a in data["annotations"] if a.get("category_id") in keep]}
     _check_sizes(run_dir, truth_coco, data)
     truth_row = read_truth_row(row_csv) if row_csv is not None else None
     check_out_folder(out)
@@ -416,6 +421,7 @@ def evaluate_run(run_dir: Path, truth_coco: Path, row_csv: Path | None, out: Pat
         "truth": str(truth_coco), "truth_sha256": sha256_file(Path(truth_coco)),
         "row": str(row_csv) if row_csv is not None else None,
         "row_sha256": sha256_file(Path(row_csv)) if row_csv is not None else None,
+        "truth_label": label,
         "run_height_cm": _run_height_cm(run_dir), "truth_height_cm": _truth_height_cm(truth_coco, data),
         "match_iou": 0.5, "det_score_threshold": 0.5,   # detection_figures and width_errors as called above
         "frames_scored": len(truth), "notes": notes,

@@ -350,3 +350,25 @@ def test_evaluate_notes_another_measuring_height_and_refuses_truth_at_another_si
     r = CliRunner().invoke(app, ["evaluate", str(tmp_path / "out"), "--truth", str(tmp_path / "half.json")])
     assert r.exit_code == 2 and r.output == (f"phenocli: {tmp_path / 'half.json'}: labels f0 at 320×300, the run's "
                                              "frames are 640×600: is it the truth of images at another size?\n")
+
+
+def test_truth_of_several_categories_is_scored_on_the_stalks_label(tmp_path):
+    from typer.testing import CliRunner
+
+    from constructed import write_input_folder
+    from phenocli.cli import app
+    coco = write_input_folder(tmp_path / "in")
+    r = CliRunner().invoke(app, ["width", str(tmp_path / "in"), "-d", str(coco), "-o", str(tmp_path / "out"), "-q"])
+    assert r.exit_code == 0, r.output
+    plain = dict(zip(*evaluate_run(tmp_path / "out", coco, None, tmp_path / "e0")[["metric", "value"]].to_numpy().T))
+    data = json.loads(coco.read_text())
+    data["categories"].append({"id": 7, "name": "leaf"})
+    data["annotations"].append(dict(data["annotations"][0], id=999, category_id=7, bbox=[300, 10, 60, 30]))
+    (tmp_path / "mixed.json").write_text(json.dumps(data))
+    r = CliRunner().invoke(app, ["evaluate", str(tmp_path / "out"), "--truth", str(tmp_path / "mixed.json")])
+    assert r.exit_code == 2 and "labels objects of 2 categories" in r.output and "--label NAME" in r.output
+    name = data["categories"][0]["name"]
+    got = dict(zip(*evaluate_run(tmp_path / "out", tmp_path / "mixed.json", None, tmp_path / "e1", label=name)
+                   [["metric", "value"]].to_numpy().T))
+    assert got["det_n_gt"] == plain["det_n_gt"] and got["det_f1"] == plain["det_f1"]     # the leaf is not a stalk
+    assert json.loads((tmp_path / "e1" / "evaluation.json").read_text())["truth_label"] == name
