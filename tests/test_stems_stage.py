@@ -514,6 +514,7 @@ def test_a_main_stem_joined_by_its_laterals_is_reported_as_main_with_a_stems_wid
     # the width is the stem's (the plant's, 110 px, before the split), widened at most 2 px by the
     # laterals' round caps where they join it
     assert 12 <= main[0]["width_px"] <= 14 and main[0]["length_px"] == pytest.approx(280, abs=4)
+    assert main[0]["thickness_px"] == pytest.approx(12, abs=1)
     assert (main[0]["y1"], main[0]["y2"]) == (10, 290) and 138 <= main[0]["x1"] <= 140 and 152 <= main[0]["x2"] <= 154
     laterals = [r for r in joined if r["kind"] == "lateral"]
     assert len(laterals) == 2 and all(r["ratio"] > 4 for r in laterals)
@@ -544,6 +545,8 @@ def test_a_main_stem_joined_by_its_laterals_is_reported_as_main_with_a_stems_wid
     assert sorted(r["kind"] for r in rows) == ["lateral", "main"]
     main = next(r for r in rows if r["kind"] == "main")
     assert (main["y1"], main["y2"]) == (4, 396)
+    # its rectangle is as wide as its bow; its thickness is the stem's (drawn 13 px wide)
+    assert main["width_px"] > 40 and main["thickness_px"] == pytest.approx(13, abs=1.5)
     # a main stem leaning 25° stays whole and main
     lean = np.zeros((300, 300), np.uint8)
     cv2.line(lean, (100, 20), (100 + int(260 * np.tan(np.radians(25))), 280), 1, 12)

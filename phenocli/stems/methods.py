@@ -72,6 +72,16 @@ def _shape(pts: np.ndarray) -> tuple[float, float, float]:
     return float(length), float(width), float(np.degrees(np.arctan2(abs(ax[0]), abs(ax[1]))))
 
 
+def thickness_px(part: np.ndarray) -> float:
+    """A region's thickness along its medial ridge, px: twice the median distance to its edge of
+    the pixels no neighbour lies deeper than, less half a pixel. Unlike the minimum-area
+    rectangle's width it is a curving stem's own width, and a lateral's root does not widen it."""
+    m = cv2.copyMakeBorder(part.astype(np.uint8), 1, 1, 1, 1, cv2.BORDER_CONSTANT, value=0)
+    dt = cv2.distanceTransform(m, cv2.DIST_L2, 5)
+    ridge = (dt > 0) & (dt >= cv2.dilate(dt, np.ones((3, 3), np.uint8)))
+    return float(max(1.0, 2.0 * np.median(dt[ridge]) - 0.5)) if ridge.any() else 1.0
+
+
 def _is_main(length: float, width: float, from_vertical: float) -> bool:
     return from_vertical <= MAIN_MAX_TILT_DEG and length / width >= MAIN_MIN_RATIO
 
@@ -130,7 +140,7 @@ def main_stem_part(region: np.ndarray) -> np.ndarray:
 def stem_regions(mask: np.ndarray, min_area_px: int = 30) -> list[dict]:
     """One dict per stem region of at least ``min_area_px`` px: stem_id, area_px, the bounding box
     x1 y1 x2 y2 (px, x2/y2 exclusive), length_px and width_px of its minimum-area rectangle, their
-    ratio, and kind: 'main' (its principal axis within 30° of vertical and length/width ≥ 4.5, DEM's
+    ratio, thickness_px (:func:`thickness_px`, px), and kind: 'main' (its principal axis within 30° of vertical and length/width ≥ 4.5, DEM's
     T_r), 'lateral' (elongated, ratio ≥ 2, otherwise) or 'unknown'. Decided by shape, not height,
     so a main stem broken up by leaves stays main.
 
@@ -188,7 +198,8 @@ def stem_regions(mask: np.ndarray, min_area_px: int = 30) -> list[dict]:
         rows.append({"stem_id": len(rows), "area_px": int(part.sum()), "x1": x0 + int(xs.min()), "y1": y0 + int(ys.min()),
                      "x2": x0 + int(xs.max()) + 1, "y2": y0 + int(ys.max()) + 1,
                      "length_px": round(length, 1), "width_px": round(width, 1),
-                     "ratio": round(float(ratio), 2), "kind": kind})
+                     "ratio": round(float(ratio), 2), "kind": kind,
+                     "thickness_px": round(thickness_px(part), 1)})
     return rows
 
 

@@ -6,7 +6,7 @@ writes, atomically:
 * ``OUT/masks/NAME.png`` (255 = stem) of the first method asked for, and ``OUT/masks/METHOD/NAME.png``
   for each method when several are asked for;
 * ``OUT/stems.csv``: one row per stem region (frame, method, stem_id, area_px, x1, y1, x2, y2 px,
-  length_px, width_px, ratio, kind);
+  length_px, width_px, ratio, kind, thickness_px);
 * with ``truth``: ``OUT/metrics.csv``: pixel TP, FP, FN, precision, recall, F1 per image and
   method, and pooled over all images (frame ``ALL``);
 * with ``overlays``: ``OUT/overlays/NAME.png``, stems painted red;
@@ -424,7 +424,8 @@ def run_stems(input: Path, out: Path, methods: list[str], *, truth: Path | None 
         (out / rel).unlink(missing_ok=True)
     _remove_stale_mask_folders(out, methods)
     atomic_write_json(state, state_path)
-    cols = ["frame", "method", "stem_id", "area_px", "x1", "y1", "x2", "y2", "length_px", "width_px", "ratio", "kind"]
+    cols = ["frame", "method", "stem_id", "area_px", "x1", "y1", "x2", "y2", "length_px", "width_px", "ratio", "kind",
+            "thickness_px"]
     atomic_write_csv(pd.DataFrame(rows, columns=cols), out / "stems.csv")
     res.outputs.append(out / "stems.csv")
     scored = {r["frame"] for r in metric_rows}
