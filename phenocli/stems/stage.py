@@ -54,6 +54,10 @@ class StemsResult:
 def find_images(folder: Path) -> list[Path]:
     """The images of an input folder (or its images/ or left/ subfolder), sorted by name."""
     folder = Path(folder)
+    from ..bags.reader import is_bag
+    if folder.exists() and is_bag(folder):
+        raise PhenoError(folder, "is a ROS bag, and phenocli stems reads folders of images: `phenocli extract "
+                                 "BAG --out DIR` first, then give it DIR/left")
     if not folder.is_dir():
         raise PhenoError(folder, "input folder does not exist" if not folder.exists() else "input is not a folder")
     for sub in (folder, folder / "images", folder / "left"):
