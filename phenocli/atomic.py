@@ -83,3 +83,19 @@ def check_out_folder(out: str | Path, probe: bool = True) -> None:
                 d.rmdir()
             except OSError:
                 break
+
+
+def refuse_unowned(out: str | Path, marker: str, files, folders, file_problem: str, folder_problem: str) -> None:
+    """PhenoError unless ``out`` is a tool's own folder (it holds ``marker``, a path relative to it)
+    or holds none of ``files`` and only empty ``folders``: what a run rewrites or removes there is
+    then its own, never a user's data. ``file_problem`` / ``folder_problem``: the messages."""
+    out = Path(out)
+    if (out / marker).is_file():
+        return
+    for name in files:
+        if (out / name).is_file():
+            raise PhenoError(out / name, file_problem)
+    for name in folders:
+        d = out / name
+        if d.is_dir() and any(d.iterdir()):
+            raise PhenoError(d, folder_problem)

@@ -156,12 +156,19 @@ def _check_rle(seg: dict, path: Path, ann_id) -> None:
         raise PhenoError(path, f"annotation {ann_id}: RLE 'counts' do not describe a {size[0]}×{size[1]} mask")
 
 
+def label_matches(name, label: str) -> bool:
+    """Whether a COCO category or LabelMe label ``name`` is the class ``label`` names: the same
+    name, or a match of it as a shell pattern (``stalk*``, ``*_stalk``)."""
+    from fnmatch import fnmatchcase
+    name = str(name)
+    return name == label or fnmatchcase(name, label)
+
+
 def stalk_categories(data: dict, path: Path, label: str | None) -> set | None:
     """The category ids whose annotations are stalks: those ``label`` names (a name or a shell
     pattern), or None for all when the file's annotations are of one category (or none is named).
     PhenoError for several categories and no ``label``, or a ``label`` that names none: a leaf
     box in a CVAT export must not be counted as a stalk."""
-    from fnmatch import fnmatchcase
     cats = {c.get("id"): str(c.get("name")) for c in data.get("categories") or [] if isinstance(c, dict)}
     used = sorted({a.get("category_id") for a in data["annotations"] if isinstance(a, dict)}, key=str)
     names = sorted({cats.get(c, str(c)) for c in used})
@@ -171,7 +178,7 @@ def stalk_categories(data: dict, path: Path, label: str | None) -> set | None:
                                    f"with --label NAME")
         return None
     # the declared categories too: a drive with no stalk annotated (an empty detect run) has none in use
-    keep = {c for c in set(used) | set(cats) if fnmatchcase(cats.get(c, str(c)), label)}
+    keep = {c for c in set(used) | set(cats) if label_matches(cats.get(c, str(c)), label)}
     if not keep:
         raise PhenoError(path, f"no category matches --label {label!r} (its annotations are of: {', '.join(names) or 'none'})")
     return keep

@@ -275,13 +275,13 @@ def _truth_height_cm(truth_coco: Path, data: dict) -> float | None:
         return None
 
 
-def _check_sizes(run_dir: Path, truth_coco: Path, data: dict) -> None:
-    """PhenoError when the truth labels the run's frames at another image size (every frame both
-    list): its boxes would match none of the run's, and the figures would read as a failed detector."""
+def _check_sizes(run_dets: dict | None, truth_coco: Path, data: dict) -> None:
+    """PhenoError when the truth labels the run's frames (``run_dets``: its detections.json, parsed)
+    at another image size (every frame both list): its boxes would match none of the run's, and the
+    figures would read as a failed detector."""
     try:
-        run_images = json.loads((run_dir / "detections.json").read_text())["images"]
-        ran = {frame_name_of(im["file_name"]): (im["width"], im["height"]) for im in run_images}
-    except (OSError, ValueError, KeyError, TypeError):
+        ran = {frame_name_of(im["file_name"]): (im["width"], im["height"]) for im in run_dets["images"]}
+    except (KeyError, TypeError):
         return
     both = [(n, (im.get("width"), im.get("height")), ran[n]) for im in data["images"]
             if (n := frame_name_of(im["file_name"])) in ran]
@@ -327,7 +327,11 @@ def evaluate_run(run_dir: Path, truth_coco: Path, row_csv: Path | None, out: Pat
     keep = stalk_categories(data, Path(truth_coco), label)
     if keep is not None:
         data = {**data, "annotations": [a for a in data["annotations"] if a.get("category_id") in keep]}
-    _check_sizes(run_dir, truth_coco, data)
+    det_path = run_dir / "detections.json"
+    # parsed once: it can hold every frame's masks
+    run_dets = json.loads(det_path.read_text()) if det_path.exists() else None
+    _check_sizes(run_dets, truth_coco, data)
+    run_h, truth_h = _run_height_cm(run_dir), _truth_height_cm(truth_coco, data)
     truth_row = read_truth_row(row_csv) if row_csv is not None else None
     check_out_folder(out)
     inputs = [Path(truth_coco)] + ([Path(row_csv)] if row_csv is not None else []) + [
@@ -344,8 +348,8 @@ def evaluate_run(run_dir: Path, truth_coco: Path, row_csv: Path | None, out: Pat
     truth = load_coco_detections(truth_coco, data)
     sizes = {frame_name_of(im["file_name"]): (im["height"], im["width"]) for im in data["images"]}
     stalks = read_stalks_csv(stalks_path) if stalks_path.exists() else None   # read once: boxes and widths
-    if (run_dir / "detections.json").exists():
-        pred = load_coco_detections(run_dir / "detections.json")
+    if run_dets is not None:
+        pred = load_coco_detections(det_path, run_dets)
     else:
         s = stalks
         frames_csv = run_dir / "frames.csv"
@@ -381,7 +385,6 @@ def evaluate_run(run_dir: Path, truth_coco: Path, row_csv: Path | None, out: Pat
                  ("width_bias", summ["bias_mm"], "mm"), ("width_n_measured", summ["n_measured"], ""),
                  ("width_n_matched", len(errs), "")]
         files["width_errors.csv"] = errs
-        run_h, truth_h = _run_height_cm(run_dir), _truth_height_cm(truth_coco, data)
         if run_h is not None and truth_h is not None and abs(run_h - truth_h) > 0.5:
             notes.append(f"the run measured at {run_h:g} cm above the ground, the truth's diameters are at "
                          f"{truth_h:g} cm: the width errors include the stalks' taper between the two")
@@ -422,7 +425,7 @@ def evaluate_run(run_dir: Path, truth_coco: Path, row_csv: Path | None, out: Pat
         "row": str(row_csv) if row_csv is not None else None,
         "row_sha256": sha256_file(Path(row_csv)) if row_csv is not None else None,
         "truth_label": label,
-        "run_height_cm": _run_height_cm(run_dir), "truth_height_cm": _truth_height_cm(truth_coco, data),
+        "run_height_cm": run_h, "truth_height_cm": truth_h,
         "match_iou": 0.5, "det_score_threshold": 0.5,   # detection_figures and width_errors as called above
         "frames_scored": len(truth), "notes": notes,
     }

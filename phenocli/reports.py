@@ -13,7 +13,24 @@ from pathlib import Path
 import pandas as pd
 
 from . import __version__
-from .atomic import atomic_write_bytes
+from .atomic import atomic_write_bytes, refuse_unowned
+
+# what a pipeline run writes, replaces or removes in OUT: only in a folder that is a run's
+RUN_STATE = ".phenocli/state.json"
+OWNED_FILES = ("stalks.csv", "frames.csv", "plots.csv", "row_stalks.csv", "run.json", "detections.json", "failures.csv")
+OWNED_FOLDERS = ("stalks", "disparity", "detections", "overlays")
+
+
+def check_out_is_a_runs(out: Path) -> None:
+    """PhenoError unless what a run writes, replaces or removes in ``out`` (its reports and
+    per-frame folders) is absent or was written by phenocli, whose state file (RUN_STATE) marks the
+    folder as a run's: another frame folder's frames.csv, or a truth folder's stalks.csv, are never
+    overwritten."""
+    refuse_unowned(out, RUN_STATE, OWNED_FILES, OWNED_FOLDERS,
+                   "not written by a phenocli run into this folder (no .phenocli/state.json), and the run would "
+                   "replace or remove it: give another --out",
+                   "holds files not written by a phenocli run into this folder (no .phenocli/state.json), which "
+                   "the run would replace or remove: give another --out")
 
 
 def atomic_write_csv(table: pd.DataFrame, path: Path) -> None:

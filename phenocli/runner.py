@@ -27,7 +27,8 @@ from .errors import FrameError, PhenoError
 from .imagefiles import bit_depth, read_raw, stored_size, to_bgr8
 from .inputs import Discovery, Frame, discover, read_frame_positions, read_plots
 from .pipeline import Pipeline
-from .reports import (atomic_write_csv, atomic_write_json, provenance, read_stalks_csv, sha256_file, sha256_listing,
+from .reports import (RUN_STATE, atomic_write_csv, atomic_write_json, check_out_is_a_runs, provenance, read_stalks_csv,
+                      sha256_file, sha256_listing,
                       typed_stalks)
 from .stages import count as count_stage
 from .stages import detect as detect_stage
@@ -37,9 +38,6 @@ from .stages import width as width_stage
 
 FAILURE_COLUMNS = ["frame", "stage", "file", "problem"]
 STATE_SAVE_S = 5.0   # seconds between saves of OUT/.phenocli/state.json (and the stems' state) during a run
-# what a run writes, replaces or removes in OUT: only in a folder that is a run's (Run._check_ours)
-OWNED_FILES = ("stalks.csv", "frames.csv", "plots.csv", "row_stalks.csv", "run.json", "detections.json", "failures.csv")
-OWNED_FOLDERS = ("stalks", "disparity", "detections", "overlays")
 
 
 @dataclass
@@ -72,25 +70,6 @@ class RunResult:
     def exit_code(self) -> int:
         """1 when a frame failed or an input was skipped (a cron job must notice), else 0."""
         return 1 if self.failures or self.skipped_inputs or self.source_problems else 0
-
-
-def check_out_is_a_runs(out: Path) -> None:
-    """PhenoError unless what a run writes, replaces or removes in ``out`` (its reports and
-    per-frame folders) is absent or was written by phenocli, whose state file
-    (OUT/.phenocli/state.json) marks the folder as a run's: another frame folder's frames.csv, or a
-    truth folder's stalks.csv, are never overwritten."""
-    out = Path(out)
-    if (out / ".phenocli" / "state.json").is_file():
-        return
-    for name in OWNED_FILES:
-        if (out / name).is_file():
-            raise PhenoError(out / name, "not written by a phenocli run into this folder (no "
-                             ".phenocli/state.json), and the run would replace or remove it: give another --out")
-    for name in OWNED_FOLDERS:
-        d = out / name
-        if d.is_dir() and any(d.iterdir()):
-            raise PhenoError(d, "holds files not written by a phenocli run into this folder (no "
-                                ".phenocli/state.json), which the run would replace or remove: give another --out")
 
 
 def image_size(calib: StereoCalibration, frames: list[Frame]) -> tuple[int, int]:
@@ -183,6 +162,7 @@ class Run:
             raise PhenoError(Path(opts.detections), "is the file this run writes (OUT/detections.json), so the run "
                              "would replace what it reads: give another --out, or run width or count into this "
                              "one without --detections (they reuse the boxes phenocli detect wrote there)")
+        check_out_is_a_runs(self.out)      # before the detections file and the models are read
         if opts.detections_label is not None and opts.detections is None:
             raise PhenoError(None, "--label names the stalks' category of a --detections file: give the file")
         if opts.detections is not None:
@@ -190,8 +170,7 @@ class Run:
             names = {f.name for f in self.disc.frames} | {s.name for s in self.disc.skipped}
             self.detections, info = read_detections(Path(opts.detections), names, opts.detections_label)
             # the label chooses which of the file's boxes are stalks: part of what the outputs come from
-            self.det_sha = sha256_file(Path(opts.detections)) + (f"|label {opts.detections_label}"
-                                                                 if opts.detections_label is not None else "")
+            self.det_sha = sha256_file(Path(opts.detections))
             # a COCO file lists the images its tool looked at, with their sizes (None: a CSV)
             self.det_sizes = info.get(IMAGE_SIZES)
             self._check_detection_sizes()
@@ -239,14 +218,15 @@ class Run:
         # the files each stage reads besides the outputs of earlier stages (pipeline.STAGE_INPUTS)
         sha = {kind: info["sha256"] for kind, (_, info) in self.models.items()}
         seen = self._images_seen()
+        # the label chooses which of the file's boxes are stalks: part of what the outputs come from
+        dets_key = self.det_sha + (f"|label {opts.detections_label}" if opts.detections_label is not None else "")
         self.keys = pipeline.stage_keys({
             "disparity": self.calib.sha256,
-            "detect": seen + sha.get("detector", "") + self.det_sha,
-            "segment": seen + sha.get("segmenter", "") + self.det_sha,
-            "width": self.calib.sha256 + self.det_sha,
+            "detect": seen + sha.get("detector", "") + dets_key,
+            "segment": seen + sha.get("segmenter", "") + dets_key,
+            "width": self.calib.sha256 + dets_key,
             "count": self.calib.sha256,
         })
-        check_out_is_a_runs(self.out)
         self.result = RunResult(frames=len(self.disc.frames))
         for file, problem in opts.source_problems:     # printed already, where they were found
             self.warnings.append(f"{file}: {problem}")
@@ -383,7 +363,7 @@ class Run:
         return self.out / "stalks" / f"{frame.name}.csv"
 
     def _state_path(self) -> Path:
-        return self.out / ".phenocli" / "state.json"
+        return self.out / RUN_STATE
 
     def _load_state(self) -> dict:
         try:
@@ -470,7 +450,8 @@ class Run:
         calibration that gives the size; else each frame is checked against its own image."""
         if self.calib.image_size is None or not self.det_sizes:
             return
-        given = {n: s for n, s in self.det_sizes.items() if s is not None and n in {f.name for f in self.disc.frames}}
+        names = {f.name for f in self.disc.frames}
+        given = {n: s for n, s in self.det_sizes.items() if s is not None and n in names}
         wrong = {n: s for n, s in given.items() if tuple(s) != tuple(self.calib.image_size)}
         if given and len(wrong) == len(given):
             name, (w, h) = next(iter(wrong.items()))
@@ -478,12 +459,10 @@ class Run:
             raise PhenoError(Path(self.opts.detections), f"is for {w}×{h} images ({name}), the frames are {cw}×{ch}: "
                              "its boxes would be on the wrong pixels (scale them, or export at the frames' size)")
 
-    def _file_dets(self, frame: Frame, shape: tuple[int, int]) -> list[Detection]:
-        """The detections file's boxes of ``frame``, whose image the run sees at ``shape`` (h, w) px.
-        FrameError when a COCO file does not list the frame (its tool did not look at it: that is
+    def _check_file_frame(self, frame: Frame, shape: tuple[int, int]) -> None:
+        """FrameError when the detections file cannot serve ``frame``, whose image the run sees at
+        ``shape`` (h, w) px: a COCO file that does not list it (its tool did not look at it: that is
         not "no stalk", which an image listed without annotations is) or lists it at another size."""
-        if self.detections is None:
-            return []
         if self.det_sizes is not None:
             if frame.name not in self.det_sizes:
                 raise FrameError(Path(self.opts.detections), "does not list this frame in its images: the tool that "
@@ -492,12 +471,15 @@ class Run:
             if size is not None and tuple(size) != (shape[1], shape[0]):
                 raise FrameError(Path(self.opts.detections), f"lists this frame at {size[0]}×{size[1]}, the image "
                                  f"the run sees is {shape[1]}×{shape[0]}")
-        return copy.deepcopy(self.detections.get(frame.name, []))
+
+    def _file_dets(self, frame: Frame) -> list[Detection]:
+        """The detections file's boxes of ``frame`` (checked by :meth:`_check_file_frame` first)."""
+        return copy.deepcopy(self.detections.get(frame.name, [])) if self.detections is not None else []
 
     def _detect(self, frame: Frame, pair) -> list[Detection]:
         """Boxes from the detections file, or from the detector (cached in OUT/detections/)."""
         if self.detections is not None:
-            return self._file_dets(frame, pair[0].shape[:2])
+            return self._file_dets(frame)
         if self._is_done("detect", frame):
             return read_frame_detections(self._boxes_out(frame))
         dets = detect_stage.detect_frame(self.models["detector"][0], pair[0], self.pipeline.params("detect"))
@@ -509,7 +491,7 @@ class Run:
         """The detections with the segmenter's masks (cached in OUT/detections/NAME.json)."""
         if self._is_done("segment", frame):
             return read_frame_detections(self._masks_out(frame))
-        dets = self._file_dets(frame, pair[0].shape[:2]) if dets is None else dets
+        dets = self._file_dets(frame) if dets is None else dets
         model = self.models.get("segmenter", (None, None))[0]
         dets = segment_stage.segment_frame(model, pair[0], dets, self.pipeline.params("segment"))
         write_frame_detections(self._masks_out(frame), dets)
@@ -517,7 +499,7 @@ class Run:
         return dets
 
     def _width(self, frame: Frame, pair, disparity: np.ndarray, dets: list[Detection] | None) -> pd.DataFrame:
-        dets = self._file_dets(frame, disparity.shape[:2]) if dets is None else dets
+        dets = self._file_dets(frame) if dets is None else dets
         rows, plane = width_stage.measure_frame(dets, disparity, self.calib, self.pipeline.params("width"))
         table = pd.DataFrame(rows, columns=width_stage.COLUMNS)
         table["frame"] = frame.name
@@ -544,7 +526,7 @@ class Run:
             pair = load_pair(frame, self.calib, left_only=not self.pipeline.reads_depth)
             if self.detections is not None:     # a frame the file cannot serve fails before any matching
                 stage = next(n for n in stages if n in ("detect", "segment", "width"))
-                self._file_dets(frame, pair[0].shape[:2])
+                self._check_file_frame(frame, pair[0].shape[:2])
                 stage = stages[0]
             disparity, dets = None, None
             for stage in stages:
@@ -706,7 +688,7 @@ class Run:
                 "frames": len(frames),
                 "listing_sha256": sha256_listing(listing, self.disc.root),
                 "detections": str(Path(self.opts.detections).resolve()) if self.opts.detections else None,
-                "detections_sha256": (self.det_sha.split("|")[0] or None),
+                "detections_sha256": self.det_sha or None,
                 "detections_label": self.opts.detections_label,
                 "frames_csv_sha256": sha256_file(self.disc.frames_csv) if self.disc.frames_csv else None,
                 "plots_csv_sha256": sha256_file(self.disc.plots_csv) if self.disc.plots_csv else None,

@@ -15,10 +15,9 @@ from pathlib import Path
 import pandas as pd
 
 from ..errors import PhenoError
-from ..reports import atomic_write_csv
+from ..reports import atomic_write_csv, check_out_is_a_runs
 from .extract import ExtractOptions, ExtractResult, extract
 from .reader import is_bag
-from ..runner import check_out_is_a_runs
 
 
 def bag_inputs(path: Path) -> list[Path] | None:

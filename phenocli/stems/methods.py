@@ -110,7 +110,7 @@ def _row_runs(m: np.ndarray) -> list[int]:
     return runs
 
 
-def main_stem_part(region: np.ndarray) -> np.ndarray:
+def main_stem_part(region: np.ndarray, runs: list[int] | None = None) -> np.ndarray:
     """The near-vertical stems inside a region that laterals join (bool, the region's shape).
 
     A segment three stem widths long (the median run of region pixels along its rows) fits inside
@@ -122,7 +122,7 @@ def main_stem_part(region: np.ndarray) -> np.ndarray:
     """
     m = region.astype(np.uint8)
     out = np.zeros(region.shape, bool)
-    runs = _row_runs(m)
+    runs = _row_runs(m) if runs is None else runs      # ``runs``: the region's row runs, if known
     if not runs:
         return out
     length = max(15, int(round(3 * float(np.median(runs)))))
@@ -162,7 +162,8 @@ def stem_regions(mask: np.ndarray, min_area_px: int = 30) -> list[dict]:
         if _is_main(*_shape(np.stack([xs, ys], axis=1))):
             pieces.append((region, x, y, True))
             continue
-        nm, mlab = cv2.connectedComponents(main_stem_part(region).astype(np.uint8), connectivity=8)
+        runs = _row_runs(region)
+        nm, mlab = cv2.connectedComponents(main_stem_part(region, runs).astype(np.uint8), connectivity=8)
         mains = []
         for j in range(1, nm):
             part = mlab == j
@@ -176,15 +177,17 @@ def stem_regions(mask: np.ndarray, min_area_px: int = 30) -> list[dict]:
         # direction it was taken at: a piece no farther from a main stem than a stem's width is
         # the stem's (a lateral reaches farther out)
         found = np.logical_or.reduce(mains)
-        width_px = float(np.median(_row_runs(region)))
+        width_px = float(np.median(runs))
         nr, rlab = cv2.connectedComponents((region & ~found).astype(np.uint8), connectivity=8)
         rest = []
+        # each main stem's distance map, made again only when a strip has joined it
+        dist = [cv2.distanceTransform((~mp).astype(np.uint8), cv2.DIST_L2, 3) for mp in mains]
         for j in range(1, nr):
             part = rlab == j
-            near = [i for i, mp in enumerate(mains)
-                    if cv2.distanceTransform((~mp).astype(np.uint8), cv2.DIST_L2, 3)[part].max() <= width_px]
+            near = [i for i in range(len(mains)) if dist[i][part].max() <= width_px]
             if near:
                 mains[near[0]] = mains[near[0]] | part
+                dist[near[0]] = cv2.distanceTransform((~mains[near[0]]).astype(np.uint8), cv2.DIST_L2, 3)
                 continue
             rest.append(part)
         pieces += [(mp, x, y, True) for mp in mains]

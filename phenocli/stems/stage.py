@@ -30,7 +30,7 @@ import numpy as np
 import pandas as pd
 
 from .. import __version__
-from ..atomic import Throttled, atomic_write_bytes, check_out_folder
+from ..atomic import Throttled, atomic_write_bytes, check_out_folder, refuse_unowned
 from ..errors import PhenoError
 from ..imagefiles import read_image, read_raw
 from ..inputs import IMAGE_EXTS
@@ -40,6 +40,7 @@ from ..runner import STATE_SAVE_S
 from .methods import METHODS, StemModels, needed_models, overlay, recognise_stems, stem_regions
 
 WEIGHTS = {"maskrcnn": "stems_maskrcnn.pt", "cascade": "stems_cascade.pt"}
+STATE = ".phenocli/stems_state.json"     # marks OUT as a stems run's, and holds its records
 
 
 @dataclass
@@ -189,17 +190,11 @@ def _check_ours(out: Path) -> None:
     is absent or was written by phenocli stems, whose state file marks the folder as its own: a
     labelled dataset's masks/ (as ``phenocli stems-synth`` writes) or another tool's run.json are
     never overwritten or removed."""
-    if (out / ".phenocli" / "stems_state.json").is_file():
-        return
-    for sub in ("masks", "overlays"):
-        d = out / sub
-        if d.is_dir() and any(d.iterdir()):
-            raise PhenoError(d, "holds files phenocli stems did not write (--out has no .phenocli/stems_state.json), "
-                                "which a run would overwrite or remove: give another --out")
-    for name in ("run.json", "stems.csv", "metrics.csv", "failures.csv"):
-        if (out / name).is_file():
-            raise PhenoError(out / name, "not written by phenocli stems (--out has no .phenocli/stems_state.json), "
-                                         "and a run would replace it: give another --out")
+    refuse_unowned(out, STATE, ("run.json", "stems.csv", "metrics.csv", "failures.csv"), ("masks", "overlays"),
+                   "not written by phenocli stems (--out has no .phenocli/stems_state.json), and a run would "
+                   "replace it: give another --out",
+                   "holds files phenocli stems did not write (--out has no .phenocli/stems_state.json), which a "
+                   "run would overwrite or remove: give another --out")
 
 
 def _method_keys(methods: list[str], weights_sha: dict[str, str], dem_params, score_threshold: float) -> dict[str, str]:
@@ -339,7 +334,7 @@ def run_stems(input: Path, out: Path, methods: list[str], *, truth: Path | None 
     dem_params = dem_params or DemParams()
     keys = _method_keys(methods, weights_sha, dem_params, score_threshold)
     key = json.dumps({"methods": methods, "keys": keys}, sort_keys=True)
-    state_path = out / ".phenocli" / "stems_state.json"
+    state_path = out / STATE
     state = _read_state(state_path) if state_path.is_file() and not force else {}
     # files: {mask file relative to OUT: [image name, method, method key, image signature]}, for
     # every mask file whose content is known; a file not listed is redone

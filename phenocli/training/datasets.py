@@ -43,14 +43,13 @@ import hashlib
 import json
 from collections import Counter
 from dataclasses import dataclass, field
-from fnmatch import fnmatchcase
 from pathlib import Path
 
 import cv2
 import numpy as np
 
 from .. import imagefiles
-from ..detections import Detection, _check_rle, _number
+from ..detections import Detection, _check_rle, _number, label_matches
 from ..errors import PhenoError
 from ..models.lean import LABEL_OF_LEAN, UPRIGHT, lean_of_mask
 from ..models.segmenter import MAX_SNIP_SIDE, snip_scale  # noqa: F401  (the run-time resize, shared)
@@ -447,13 +446,6 @@ def _stated_size(height, width, path: Path, what: str) -> tuple[int, int] | None
     if min(size) < 0:
         raise PhenoError(path, f"{what} must be whole numbers >= 0, got {width!r} × {height!r}")
     return size if min(size) > 0 else None
-
-
-def label_matches(name, label: str) -> bool:
-    """Whether a COCO category or LabelMe label ``name`` is the class ``label`` names: the same
-    name, or a match of it as a shell pattern (``stalk*``, ``*_stalk``)."""
-    name = str(name)
-    return name == label or fnmatchcase(name, label)
 
 
 @dataclass
