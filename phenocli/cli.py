@@ -347,7 +347,8 @@ def extract(bag: Path = typer.Argument(..., help="A ROS bag: .bag, .bag.active, 
 
 
 @app.command()
-def stems(input: Path = typer.Argument(..., help="Folder of colour images (or its images/ or left/ folder)."),
+def stems(input: Path = typer.Argument(..., help="Folder of colour images (or its images/ or left/ folder), a ROS "
+                                       "bag (.bag, .mcap, .db3, ROS 2 bag folder) or a folder of bags."),
           out: Path = OutOpt,
           method: str = typer.Option("hybrid", "--method", help="dem, maskrcnn, cascade or hybrid; several "
                                      "comma-separated (the first one's masks go to OUT/masks/)."),
@@ -361,22 +362,52 @@ def stems(input: Path = typer.Argument(..., help="Folder of colour images (or it
           min_score: float = typer.Option(0.5, "--min-score", help="Mask R-CNN instances scoring below this are dropped."),
           dem_param: Optional[list[str]] = typer.Option(None, "--dem-param", help="A duality-edge parameter, "
                                                         "KEY=VALUE (repeatable), e.g. t_y=35 or segmentation=otsu."),
+          topic: Optional[str] = typer.Option(None, "--topic", help="Bags: the camera's image topic (default: a "
+                                              "stereo pair's left camera, else the one colour camera)."),
+          start: Optional[float] = StartOpt, end: Optional[float] = EndOpt,
+          every: int = typer.Option(1, "--every", help="Bags: keep every Nth image."),
           force: bool = ForceOpt, quiet: bool = QuietOpt):
     """Tomato main and lateral stems at night: duality-edge method, Mask R-CNN, cascade, hybrid."""
+    from .stems.from_bags import run_stems_on_bags, stems_bags
     from .stems.stage import parse_dem_params, parse_methods, run_stems
     try:
         methods = parse_methods(method)
-        res = run_stems(input, out, methods, truth=truth, overlays=overlays, maskrcnn=maskrcnn, cascade=cascade,
-                        score_threshold=min_score, dem_params=parse_dem_params(dem_param or []), force=force,
-                        progress=not quiet, command=sys.argv)
+        args = dict(truth=truth, overlays=overlays, maskrcnn=maskrcnn, cascade=cascade, score_threshold=min_score,
+                    dem_params=parse_dem_params(dem_param or []), force=force, progress=not quiet, command=sys.argv)
+        bags = stems_bags(input)
+        if bags is None:
+            if topic is not None or start is not None or end is not None or every != 1:
+                raise PhenoError(input, "--topic, --start, --end and --every are for bags, and this is a folder of images")
+            res = run_stems(input, out, methods, **args)
+        else:
+            batch = run_stems_on_bags(bags, input, out, _bag_options(None, None, None, start, end, every, 0.0, quiet),
+                                      topic, lambda t: typer.echo(t, err=True), methods=methods, **args)
     except PhenoError as exc:
         _fatal(exc)
+    if bags is None:
+        raise typer.Exit(_stems_summary(res, out))
+    worst = 0
+    for r in batch.runs:
+        if r.result is not None:
+            worst = max(worst, _stems_summary(r.result, r.out))
+    if not batch.single:
+        typer.echo(f"{batch.processed} of {len(batch.runs)} bag(s) processed → {out}")
+        if batch.failures_csv is not None:
+            typer.echo(f"  {sum(r.problem is not None or r.warning is not None for r in batch.runs)} problem(s) "
+                       f"recorded in {batch.failures_csv}", err=True)
+            worst = max(worst, EXIT_FAILED_FRAMES if batch.processed else EXIT_BAD_INPUT)
+    raise typer.Exit(worst)
+
+
+def _stems_summary(res, out: Path) -> int:
+    """Print one stems run's summary; return its exit code (1 when an image failed)."""
     typer.echo(f"stems: {res.images} image(s), {res.reused} reused, {len(res.failures)} problem(s) → {out}")
     for m, t in res.totals.items():
         typer.echo(f"  {m:<9} pixel precision {t['precision']:.3f}  recall {t['recall']:.3f}  F1 {t['f1']:.3f}")
     if res.failures:
         typer.echo(f"  see {out / 'failures.csv'}", err=True)
-        raise typer.Exit(EXIT_FAILED_FRAMES)
+        return EXIT_FAILED_FRAMES
+    return 0
 
 
 @app.command("stems-synth")

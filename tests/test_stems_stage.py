@@ -108,14 +108,10 @@ def test_hybrid_is_cascade_or_maskrcnn_and_cascade_stays_inside_dem(folder, tmp_
 
 
 def test_bad_inputs_are_one_line(folder, tmp_path):
-    from phenocli.bags.writer import bag_from_folder
-    from phenocli.synth import write_scene
-    write_scene(tmp_path / "scene", frames=1, seed=1, width=96, height=72)
-    BAG = bag_from_folder(tmp_path / "scene", tmp_path / "drive.bag")
     runner = CliRunner()
     cases = [
         (["stems", str(tmp_path / "nope"), "--out", str(tmp_path / "o")], "input folder does not exist"),
-        (["stems", str(BAG), "--out", str(tmp_path / "o")], "is a ROS bag, and phenocli stems reads folders of images"),
+        (["stems", str(folder / "images"), "--out", str(tmp_path / "o"), "--every", "2"], "are for bags"),
         (["stems", str(folder / "images"), "--out", str(tmp_path / "o"), "--method", "magic"], "--method must be"),
         (["stems", str(folder / "images"), "--out", str(tmp_path / "o"), "--method", "maskrcnn",
           "--maskrcnn", str(tmp_path / "none.pt")], "weights file does not exist"),

@@ -316,10 +316,13 @@ def _write_calibration(bag: Bag, infos: dict, opts: ExtractOptions, out: Path, r
 # ---------------------------------------------------------------------------------------------
 # pass 2: images
 
-def _image_bytes(msg, msgtype: str, image_format: str) -> tuple[bytes, str]:
-    """(file bytes, extension) for one image message; compressed payloads pass through untouched."""
+def _image_bytes(msg, msgtype: str, image_format: str, colour: bool = False) -> tuple[bytes, str]:
+    """(file bytes, extension) for one image message; compressed payloads pass through untouched.
+    ``colour``: a grey or single-channel image is an ImageDecodeError (for colour-only methods)."""
     if msgtype == tp.COMPRESSED:
         arr = img_codec.compressed_to_array(msg)        # proves the payload decodes
+        if colour and not img_codec.is_colour(arr):
+            raise img_codec.ImageDecodeError(f"'{msg.format}' holds a grey image, and colour is needed")
         fmt = str(msg.format).lower()
         swapped = "compressed" in fmt and fmt.split("compressed", 1)[1].strip().startswith("rgb")
         if arr.dtype == np.float32:   # compressedDepth 32FC1: metres, which a PNG would round to 8 bits
@@ -334,6 +337,8 @@ def _image_bytes(msg, msgtype: str, image_format: str) -> tuple[bytes, str]:
     arr = img_codec.image_to_array(msg)
     if arr.dtype == np.float32:
         raise img_codec.ImageDecodeError(f"{msg.encoding} is a float image, not a camera image")
+    if colour and not img_codec.is_colour(arr):
+        raise img_codec.ImageDecodeError(f"{msg.encoding} is a grey image, and colour is needed")
     ok, buf = cv2.imencode("." + image_format, arr)
     if not ok:
         raise img_codec.ImageDecodeError(f"cannot encode a {arr.dtype} {arr.shape} image as {image_format}")

@@ -102,6 +102,47 @@ def choose_stereo(info: BagInfo, left: str | None = None, right: str | None = No
     return l_name, r_name
 
 
+# Topics of one camera that are not its colour picture: depth and infrared streams of RGB-D cameras
+_NOT_A_PICTURE = {"depth", "aligned_depth_to_color", "infra", "infra1", "infra2", "ir", "disparity", "confidence"}
+_COLOUR_WORDS = {"color", "colour", "rgb", "image_color", "image_rect_color"}
+
+
+def choose_camera(info: BagInfo, topic: str | None = None) -> str:
+    """The image topic of one camera: the one asked for, else the left camera of a stereo pair,
+    else the only colour camera.
+
+    Depth and infrared streams (``/camera/depth/image_rect_raw``, ``/camera/infra1/...``) are left
+    out; a topic named for colour (``color``, ``rgb``, ``image_color``) beats one that is not, and
+    rectified beats raw as for stereo. PhenoError naming the bag when the topic asked for is not an
+    image topic, when there is no image topic, or when several cameras are equally likely (name
+    one with ``--topic``).
+    """
+    if topic:
+        _require(info, topic, "--topic")
+        return topic
+    try:
+        return choose_stereo(info)[0]
+    except PhenoError:
+        pass
+    images = {n: t for n, t in info.topics.items() if t.msgtype in (IMAGE, COMPRESSED) and t.count != 0}
+    pictures = {n: t for n, t in images.items()
+                if not _NOT_A_PICTURE & {p.lower() for p in re.split(r"[/]", n) if p}}
+    if not pictures:
+        listed = ", ".join(images) or "no image topics with messages"
+        raise PhenoError(info.path, f"no camera image topic found (has {listed}); name one with --topic TOPIC")
+
+    def key(name: str) -> tuple:
+        parts = {p.lower() for p in name.split("/") if p}
+        return (not parts & _COLOUR_WORDS, *_rank(name, pictures[name].msgtype))
+
+    ranked = sorted(pictures, key=lambda n: (key(n), n))
+    best = [n for n in ranked if key(n) == key(ranked[0])]
+    # the raw and compressed transports of one camera are one camera: the raw Image wins on _rank
+    if len(best) > 1:
+        raise PhenoError(info.path, f"several camera image topics ({', '.join(best)}): name one with --topic TOPIC")
+    return best[0]
+
+
 def camera_info_for(info: BagInfo, image_topic: str) -> str | None:
     """The CameraInfo topic beside an image topic (same namespace), or None."""
     ns = image_topic.rsplit("/", 1)[0]

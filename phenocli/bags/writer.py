@@ -204,6 +204,25 @@ def write_stereo_bag(path: Path | str, frames: Iterable[StereoFrame], *, storage
     return path
 
 
+def write_camera_bag(path: Path | str, topics: dict[str, tuple[str, list[tuple[int, np.ndarray | bytes]]]], *,
+                     storage: str = "ros1") -> Path:
+    """A bag of image topics, e.g. one colour camera with a depth stream beside it; return its path.
+
+    ``topics``: {topic: (encoding, [(header stamp ns, image: BGR or grey array, or encoded bytes)])}.
+    Record times equal header stamps; messages are written in time order over all topics.
+    """
+    path = Path(path)
+    out = _Out(path, storage)
+    items = sorted(((stamp, topic, enc, img) for topic, (enc, imgs) in topics.items() for stamp, img in imgs),
+                   key=lambda item: item[0])     # stable: equal stamps keep their order
+    try:
+        for stamp, topic, enc, img in items:
+            out.write(topic, image_message(out, img, enc, stamp, topic.strip("/").split("/")[0]), stamp)
+    finally:
+        out.close()
+    return path
+
+
 def bag_from_folder(folder: Path | str, path: Path | str, *, storage: str = "ros1", encoding: str = "jpeg",
                     start_ns: int = 1_700_000_000_000_000_000, frame_period_s: float = 0.5,
                     gnss: bool = False) -> Path:

@@ -1,7 +1,7 @@
 """``phenocli stems``: the file layer around :func:`.methods.recognise_stems`.
 
-Reads every image of INPUT (``INPUT/*.png|jpg|…``, or ``INPUT/images/``, or ``INPUT/left/``) and
-writes, atomically:
+Reads every image of INPUT (``INPUT/*.png|jpg|…``, or ``INPUT/images/``, or ``INPUT/left/``; a bag's
+images are extracted first by :mod:`.from_bags`) and writes, atomically:
 
 * ``OUT/masks/NAME.png`` (255 = stem) of the first method asked for, and ``OUT/masks/METHOD/NAME.png``
   for each method when several are asked for;
@@ -57,8 +57,8 @@ def find_images(folder: Path) -> list[Path]:
     folder = Path(folder)
     from ..bags.reader import is_bag
     if folder.exists() and is_bag(folder):
-        raise PhenoError(folder, "is a ROS bag, and phenocli stems reads folders of images: `phenocli extract "
-                                 "BAG --out DIR` first, then give it DIR/left")
+        raise PhenoError(folder, "is a ROS bag: run_stems reads folders of images, and `phenocli stems BAG` "
+                                 "extracts a bag's images first (phenocli.stems.from_bags)")
     if not folder.is_dir():
         raise PhenoError(folder, "input folder does not exist" if not folder.exists() else "input is not a folder")
     for sub in (folder, folder / "images", folder / "left"):
@@ -298,8 +298,14 @@ def _read_state(path: Path) -> dict:
 def run_stems(input: Path, out: Path, methods: list[str], *, truth: Path | None = None, overlays: bool = False,
               maskrcnn: Path | None = None, cascade: Path | None = None, score_threshold: float = 0.5,
               dem_params=None, force: bool = False, progress: bool = False,
-              command: list[str] | None = None) -> StemsResult:
-    """Recognise stems in every image of ``input``; see the module docstring for what is written."""
+              command: list[str] | None = None, source: dict | None = None,
+              source_failures: list[tuple[str, str]] | None = None) -> StemsResult:
+    """Recognise stems in every image of ``input``; see the module docstring for what is written.
+
+    ``source`` (recorded in run.json) names where the images came from, e.g. the bag they were
+    extracted from; ``source_failures`` (frame, problem) are what was lost before this run (images
+    a bag held that could not be extracted, its damage), listed first in failures.csv.
+    """
     from tqdm import tqdm
 
     from .dem import DemParams
@@ -360,7 +366,7 @@ def run_stems(input: Path, out: Path, methods: list[str], *, truth: Path | None 
     recorded: dict[str, list[str]] = {}      # image name -> its files recorded by earlier runs
     for rel, e in files.items():
         recorded.setdefault(e[0], []).append(rel)
-    res = StemsResult()
+    res = StemsResult(failures=list(source_failures or []))
     rows, metric_rows = [], []
     pooled = {m: [0, 0, 0] for m in methods}
     # marks saved every few seconds and when the run stops, not after every image (see Throttled)
@@ -443,6 +449,7 @@ def run_stems(input: Path, out: Path, methods: list[str], *, truth: Path | None 
     elif (out / "failures.csv").exists():
         (out / "failures.csv").unlink()
     atomic_write_json({"phenocli_version": __version__, "command": command, "input": str(Path(input).resolve()),
+                       "source": source,
                        "methods": methods, "weights": {k: {"path": str(Path(p).resolve()), "sha256": weights_sha[k]}
                                                        for k, p in paths.items()},
                        "dem_params": vars(dem_params), "score_threshold": score_threshold,

@@ -1,0 +1,156 @@
+"""One camera's images of a bag as a folder of images: what ``phenocli stems`` reads.
+
+Writes ``OUT/images/NAME.ext`` for each image message of one topic (:func:`.topics.choose_camera`)
+in the window and sampling asked for, ``OUT/stamps.csv`` (frame, stamp_ns), ``OUT/failures.csv``
+(frame, problem) for images that could not be decoded or are not in colour, and
+``OUT/extract.json`` (provenance). Names, payloads and reruns are as for stereo extraction
+(:mod:`.extract`): NAME is the header stamp, compressed payloads are written as they are, files
+already there are not rewritten, a bag unchanged since the last extraction is not read again, and
+OUT ends up holding exactly the images this run selects.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+from ..atomic import atomic_write_bytes
+from ..errors import PhenoError
+from ..reports import atomic_write_csv, atomic_write_json
+from . import images as img_codec
+from . import topics as tp
+from .extract import (ExtractOptions, ExtractResult, _check_owner, _existing, _fingerprint, _image_bytes,
+                      _options, _provenance, _stamp_ns, _what_it_selects, frame_name)
+from .reader import Bag
+
+IMAGES = "images"
+
+
+def _unchanged(out: Path, bag_path: Path, opts: ExtractOptions, topic: str | None) -> ExtractResult | None:
+    """The last extraction's result when OUT holds it whole and neither the bag, the options, the
+    topic asked for nor phenocli have changed; None when the bag must be read again."""
+    try:
+        prov = json.loads((out / "extract.json").read_text())
+        before = prov["result"]
+        if (prov.get("fingerprint") != _fingerprint(bag_path, opts) or prov.get("topic_asked") != topic
+                or _what_it_selects(prov["options"]) != _what_it_selects(_options(opts))):
+            return None
+        present = {f.stem for f in (out / IMAGES).iterdir() if f.is_file()}
+        names = pd.read_csv(out / "stamps.csv", dtype={"frame": str}, keep_default_na=False)["frame"]
+        if len(present) != before["frames"] or set(names) != present:
+            return None
+        res = ExtractResult(**{k: v for k, v in before.items() if k in ExtractResult.__dataclass_fields__})
+    except (OSError, ValueError, KeyError, TypeError):
+        return None
+    res.bag, res.out = Path(bag_path), out
+    res.failures = [tuple(f) for f in res.failures]
+    res.existing, res.written = res.existing + res.written, 0
+    res.notes = list(res.notes) + ["unchanged since the last extraction: the bag was not read again"]
+    return res
+
+
+def extract_camera(bag_path: Path | str, out: Path | str, opts: ExtractOptions | None = None,
+                   topic: str | None = None, log: Callable[[str], None] | None = None) -> ExtractResult:
+    """Extract one camera's colour images of a bag into ``out/images/``; return what was written.
+
+    ``topic`` names the image topic (default: :func:`.topics.choose_camera`); ``opts`` gives the
+    window (``start_s``/``end_s``), ``every`` and the format of raw images, and its stereo and
+    position fields are not used. The result's ``left_topic`` is the camera's topic and
+    ``right_topic`` is empty. PhenoError (one line, naming the bag) for a bag that cannot be
+    opened, a topic that is not there, an OUT holding another bag's images or bad options; an image
+    that cannot be decoded or is grey is a row of failures.csv; damage part-way through ends the
+    extraction there, with what came before it kept (:attr:`ExtractResult.damage`).
+    """
+    opts = opts or ExtractOptions()
+    if errs := opts.check():
+        raise PhenoError(None, "; ".join(errs))
+    out = Path(out)
+    log = log or (lambda s: None)
+    t_start = time.time()
+    _check_owner(out, Path(bag_path))
+    again = _unchanged(out, Path(bag_path), opts, topic)
+    if again is not None:
+        log(f"extract: {again.frames} image(s) in {out / IMAGES}, unchanged since the last extraction "
+            f"(bag not read again)")
+        return again
+    with Bag(bag_path) as bag:
+        info = bag.info
+        try:
+            camera = tp.choose_camera(info, topic)
+        except PhenoError:
+            damage = next((n for n in info.notes if n.startswith("damaged")), None)
+            if damage and not any(t.msgtype in (tp.IMAGE, tp.COMPRESSED) for t in info.topics.values()):
+                raise PhenoError(bag.path, f"{damage}, before any image message") from None
+            raise
+        res = ExtractResult(Path(bag_path), out, camera, "")
+        t0 = info.start_ns or 0
+        if opts.start_s is not None and info.end_ns is not None and t0 + int(opts.start_s * 1e9) >= info.end_ns:
+            raise PhenoError(bag.path, f"--start {opts.start_s:g} s is at or after the end of the bag, which spans "
+                                       f"{(info.end_ns - t0) / 1e9:.1f} s")
+        res.notes += [n for n in info.notes if not n.startswith("damaged")]
+        lo = None if opts.start_s is None else t0 + int(opts.start_s * 1e9)
+        hi = None if opts.end_s is None else t0 + int(opts.end_s * 1e9)
+        (out / IMAGES).mkdir(parents=True, exist_ok=True)
+        kept: list[tuple[str, int]] = []
+        used: set[str] = set()
+        index = 0
+        for m in bag.messages([camera], lo, hi):
+            try:
+                msg = bag.decode(m)
+            except PhenoError as exc:
+                res.failures.append((str(m.log_ns), str(exc)))
+                continue
+            stamp = _stamp_ns(msg)
+            name = frame_name(stamp)
+            if name in used:          # an unset or frozen camera clock repeats stamps
+                k = 1
+                while f"{name}_{k}" in used:
+                    k += 1
+                name = f"{name}_{k}"
+                if not any(n.startswith("header stamps repeat") for n in res.notes):
+                    res.notes.append("header stamps repeat: images with the same stamp get a _N suffix")
+            used.add(name)
+            index += 1
+            res.pairs += 1
+            if (index - 1) % opts.every:
+                res.sampled_out += 1
+                continue
+            if _existing(out / IMAGES, name) is not None:
+                res.existing += 1
+            else:
+                try:
+                    data, ext = _image_bytes(msg, m.msgtype, opts.image_format, colour=True)
+                except img_codec.ImageDecodeError as exc:
+                    res.failures.append((name, f"{camera}: {exc}"))
+                    continue
+                atomic_write_bytes(out / IMAGES / f"{name}{ext}", data)
+                res.written += 1
+            kept.append((name, stamp))
+        res.damage = bag.damage or next((n for n in info.notes if n.startswith("damaged")), None)
+        if res.damage:
+            res.notes = [n for n in res.notes if res.damage not in n]
+
+    keep = {n for n, _ in kept}
+    removed = [f for f in (out / IMAGES).iterdir() if f.is_file() and f.stem not in keep and not f.name.startswith(".")]
+    for f in removed:
+        f.unlink()
+    if removed:
+        res.notes.append(f"removed {len(removed)} image(s) an earlier run wrote that this window and sampling leave out")
+    kept.sort(key=lambda k: k[1])
+    atomic_write_csv(pd.DataFrame({"frame": [n for n, _ in kept],
+                                   "stamp_ns": np.array([s for _, s in kept], np.int64)}), out / "stamps.csv")
+    if res.failures:
+        atomic_write_csv(pd.DataFrame(res.failures, columns=["frame", "problem"]), out / "failures.csv")
+    elif (out / "failures.csv").exists():
+        os.remove(out / "failures.csv")
+    atomic_write_json(_provenance(res, opts, bag_path, info, time.time() - t_start) | {"topic_asked": topic},
+                      out / "extract.json")
+    log(f"extract: {res.frames} image(s) of {camera} in {out / IMAGES} ({res.written} new, {res.existing} "
+        f"already there) from {res.pairs} message(s)")
+    return res

@@ -1,0 +1,190 @@
+"""`phenocli stems` on ROS bags: the camera topic chosen, the images extracted as the bag holds them,
+masks equal to those of the same images given as a folder, reruns, sampling, folders of bags and bad
+bags. The bags are written here (phenocli.bags.writer), so what they hold is known by construction."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pandas as pd
+import pytest
+from typer.testing import CliRunner
+
+from phenocli.bags.camera import extract_camera
+from phenocli.bags.extract import frame_name
+from phenocli.bags.reader import Bag
+from phenocli.bags.topics import choose_camera
+from phenocli.bags.writer import write_camera_bag
+from phenocli.cli import app
+from phenocli.errors import PhenoError
+
+from test_stems_stage import read_mask, scene
+
+T0 = 1_700_000_000_000_000_000
+STEP = 200_000_000
+COLOUR = "/camera/color/image_raw"
+DEPTH = "/camera/depth/image_rect_raw"
+
+
+def realsense_bag(path: Path, n: int = 3, storage: str = "ros1", encoding: str = "rgb8") -> Path:
+    """A bag as an RGB-D camera records it: colour images of :func:`scene` and a 16-bit depth stream."""
+    colour = [(T0 + i * STEP, scene(i)[0]) for i in range(n)]
+    depth = [(T0 + i * STEP + 1000, np.full(scene(0)[0].shape[:2], 600 + i, np.uint16)) for i in range(n)]
+    return write_camera_bag(path, {COLOUR: (encoding, colour), DEPTH: ("mono16", depth)}, storage=storage)
+
+
+def run(*args):
+    return CliRunner().invoke(app, ["stems", *map(str, args), "-q"])
+
+
+@pytest.mark.parametrize("storage", ["ros1", "mcap"])
+def test_stems_on_a_bag_gives_the_masks_of_its_images_as_a_folder(tmp_path, storage):
+    bag = realsense_bag(tmp_path / ("rs.bag" if storage == "ros1" else "rs"), storage=storage)
+    truth = tmp_path / "truth"
+    truth.mkdir()
+    folder = tmp_path / "images"
+    folder.mkdir()
+    for i in range(3):
+        img, t = scene(i)
+        cv2.imwrite(str(truth / f"{frame_name(T0 + i * STEP)}.png"), t.astype(np.uint8) * 255)
+        cv2.imwrite(str(folder / f"{frame_name(T0 + i * STEP)}.png"), img)
+    out = tmp_path / "out"
+    r = run(bag, "--out", out, "--method", "dem", "--truth", truth)
+    assert r.exit_code == 0, r.output
+    names = [frame_name(T0 + i * STEP) for i in range(3)]
+    # the colour camera, not the depth stream beside it; the pixels as written (rgb8 turned to BGR)
+    assert sorted(p.stem for p in (out / "frames" / "images").iterdir()) == names
+    for i, name in enumerate(names):
+        assert np.array_equal(cv2.imread(str(out / "frames" / "images" / f"{name}.png")), scene(i)[0])
+    stamps = pd.read_csv(out / "frames" / "stamps.csv", dtype={"frame": str})
+    assert stamps["frame"].tolist() == names and stamps["stamp_ns"].tolist() == [T0 + i * STEP for i in range(3)]
+    info = json.loads((out / "run.json").read_text())
+    assert info["source"]["topic"] == COLOUR and info["source"]["bag"] == str(bag.resolve())
+    # the same masks and metrics as the images given as a folder
+    ref = tmp_path / "ref"
+    assert run(folder, "--out", ref, "--method", "dem", "--truth", truth).exit_code == 0
+    for name in names:
+        assert np.array_equal(read_mask(out / "masks" / f"{name}.png"), read_mask(ref / "masks" / f"{name}.png"))
+    got, want = pd.read_csv(out / "metrics.csv"), pd.read_csv(ref / "metrics.csv")
+    assert got[["tp", "fp", "fn"]].equals(want[["tp", "fp", "fn"]])
+    assert got.iloc[-1]["f1"] > 0.8
+    # a rerun neither reads the bag again nor redoes a mask
+    r = run(bag, "--out", out, "--method", "dem", "--truth", truth)
+    assert r.exit_code == 0 and "3 reused" in r.output and "bag not read again" in r.output, r.output
+
+
+def test_every_and_window_select_images_and_a_rerun_follows_them(tmp_path):
+    bag = realsense_bag(tmp_path / "rs.bag", n=5)
+    out = tmp_path / "out"
+    r = run(bag, "--out", out, "--method", "dem", "--every", "2")
+    assert r.exit_code == 0, r.output
+    names = [frame_name(T0 + i * STEP) for i in (0, 2, 4)]
+    assert sorted(p.stem for p in (out / "masks").glob("*.png")) == names
+    # a later window: the images and masks it leaves out are gone
+    r = run(bag, "--out", out, "--method", "dem", "--start", "0.5")
+    assert r.exit_code == 0, r.output
+    names = [frame_name(T0 + i * STEP) for i in (3, 4)]
+    assert sorted(p.stem for p in (out / "frames" / "images").iterdir()) == names
+    assert sorted(p.stem for p in (out / "masks").glob("*.png")) == names
+    r = run(bag, "--out", out, "--method", "dem", "--start", "9")
+    assert r.exit_code == 2 and "at or after the end of the bag" in r.output
+
+
+def test_the_camera_is_chosen_from_the_topics(tmp_path):
+    img = scene(0)[0]
+    stereo = write_camera_bag(tmp_path / "stereo.bag", {"/stereo/left/image_rect_color": ("bgr8", [(T0, img)]),
+                                                         "/stereo/right/image_rect_color": ("bgr8", [(T0, img)])})
+    both = write_camera_bag(tmp_path / "both.bag", {"/cam/image_raw": ("bgr8", [(T0, img)]),
+                                                     "/cam/image_raw/compressed": ("jpeg", [(T0, img)])})
+    two = write_camera_bag(tmp_path / "two.bag", {"/cam1/image_raw": ("bgr8", [(T0, img)]),
+                                                   "/cam2/image_raw": ("bgr8", [(T0, img)])})
+    depth = write_camera_bag(tmp_path / "depth.bag", {DEPTH: ("mono16", [(T0, np.zeros((8, 8), np.uint16))])})
+    with Bag(stereo) as b:
+        assert choose_camera(b.info) == "/stereo/left/image_rect_color"      # a stereo rig: its left camera
+    with Bag(both) as b:
+        assert choose_camera(b.info) == "/cam/image_raw"                      # raw and compressed of one camera
+    with Bag(two) as b:
+        with pytest.raises(PhenoError, match="several camera image topics"):
+            choose_camera(b.info)
+        assert choose_camera(b.info, "/cam2/image_raw") == "/cam2/image_raw"
+        with pytest.raises(PhenoError, match="topic /cam3 .* is not in the bag"):
+            choose_camera(b.info, "/cam3")
+    with Bag(depth) as b:
+        with pytest.raises(PhenoError, match="no camera image topic found"):
+            choose_camera(b.info)
+    r = run(two, "--out", tmp_path / "o", "--method", "dem")
+    assert r.exit_code == 2 and "--topic" in r.output and r.output.count("\n") == 1, r.output
+    r = run(two, "--out", tmp_path / "o", "--method", "dem", "--topic", "/cam2/image_raw")
+    assert r.exit_code == 0, r.output
+    assert json.loads((tmp_path / "o" / "run.json").read_text())["source"]["topic"] == "/cam2/image_raw"
+
+
+def test_grey_images_are_refused_and_recorded(tmp_path):
+    grey = [(T0 + i * STEP, cv2.cvtColor(scene(i)[0], cv2.COLOR_BGR2GRAY)) for i in range(2)]
+    bag = write_camera_bag(tmp_path / "grey.bag", {"/cam/image_mono": ("mono8", grey)})
+    r = run(bag, "--out", tmp_path / "o", "--method", "dem")
+    last = r.output.strip().splitlines()[-1]
+    assert r.exit_code == 2 and "no colour images extracted" in last and "mono8 is a grey image" in last, r.output
+    # one grey image among colour ones: recorded in the run's failures.csv, the others are run
+    mixed = [(T0, scene(0)[0]), (T0 + STEP, grey[1][1]), (T0 + 2 * STEP, scene(2)[0])]
+    bag = write_camera_bag(tmp_path / "mixed.bag", {"/cam/image_raw": ("jpeg", mixed)})
+    r = run(bag, "--out", tmp_path / "m", "--method", "dem")
+    assert r.exit_code == 1, r.output
+    bad = pd.read_csv(tmp_path / "m" / "failures.csv", dtype={"frame": str})
+    assert bad["frame"].tolist() == [frame_name(T0 + STEP)] and "grey" in bad["problem"][0]
+    assert len(list((tmp_path / "m" / "masks").glob("*.png"))) == 2
+
+
+def test_a_folder_of_bags_runs_each_and_records_the_bad_one(tmp_path):
+    drives = tmp_path / "drives"
+    drives.mkdir()
+    realsense_bag(drives / "row1.bag", n=2)
+    realsense_bag(drives / "row2.bag", n=3)
+    (drives / "broken.bag").write_bytes(b"not a bag at all")
+    out = tmp_path / "out"
+    r = run(drives, "--out", out, "--method", "dem")
+    assert r.exit_code == 1, r.output
+    assert len(list((out / "row1" / "masks").glob("*.png"))) == 2
+    assert len(list((out / "row2" / "masks").glob("*.png"))) == 3
+    failed = pd.read_csv(out / "failures.csv")
+    assert failed["source"].tolist() == [str(drives / "broken.bag")] and failed["stage"].tolist() == ["extract"]
+    assert "2 of 3 bag(s) processed" in r.output
+    (drives / "row1.bag").unlink()
+    (drives / "row2.bag").unlink()
+    r = run(drives, "--out", tmp_path / "none", "--method", "dem")
+    assert r.exit_code == 2 and "0 of 1 bag(s) processed" in r.output
+
+
+def test_an_out_stems_does_not_own_is_refused_before_the_bag_is_extracted(tmp_path):
+    bag = realsense_bag(tmp_path / "rs.bag", n=1)
+    out = tmp_path / "dataset"
+    (out / "masks").mkdir(parents=True)
+    (out / "masks" / "mine.png").write_bytes(b"a user's own mask")
+    r = run(bag, "--out", out, "--method", "dem")
+    assert r.exit_code == 2 and "stems_state.json" in r.output, r.output
+    assert not (out / "frames").exists() and (out / "masks" / "mine.png").read_bytes() == b"a user's own mask"
+
+
+def test_extract_camera_keeps_compressed_payloads_as_they_are(tmp_path):
+    jpgs = [(T0 + i * STEP, cv2.imencode(".jpg", scene(i)[0])[1].tobytes()) for i in range(2)]
+    bag = write_camera_bag(tmp_path / "c.bag", {"/cam/image_raw/compressed": ("jpeg", jpgs)})
+    res = extract_camera(bag, tmp_path / "x")
+    assert res.frames == 2 and res.left_topic == "/cam/image_raw/compressed"
+    for stamp, data in jpgs:
+        assert (tmp_path / "x" / "images" / f"{frame_name(stamp)}.jpg").read_bytes() == data
+
+
+def test_a_bag_cut_short_is_run_up_to_the_cut_and_the_damage_recorded(tmp_path):
+    bag = realsense_bag(tmp_path / "rs.bag", n=6)
+    cut = tmp_path / "cut.bag"
+    cut.write_bytes(bag.read_bytes()[: int(bag.stat().st_size * 0.6)])
+    out = tmp_path / "out"
+    r = run(cut, "--out", out, "--method", "dem")
+    assert r.exit_code == 1 and "cut short" in r.output, r.output
+    masks = sorted(p.stem for p in (out / "masks").glob("*.png"))
+    assert 1 <= len(masks) < 6 and masks == [frame_name(T0 + i * STEP) for i in range(len(masks))]
+    bad = pd.read_csv(out / "failures.csv", keep_default_na=False)
+    assert bad["frame"].tolist() == [""] and "cut short" in bad["problem"][0]
