@@ -188,3 +188,26 @@ def test_a_bag_cut_short_is_run_up_to_the_cut_and_the_damage_recorded(tmp_path):
     assert 1 <= len(masks) < 6 and masks == [frame_name(T0 + i * STEP) for i in range(len(masks))]
     bad = pd.read_csv(out / "failures.csv", keep_default_na=False)
     assert bad["frame"].tolist() == [""] and "cut short" in bad["problem"][0]
+
+
+IUHM = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "stereo" / "iuhm_plant" / "down"
+
+
+@pytest.mark.skipif(not IUHM.is_dir(), reason="../shared/data/stereo/iuhm_plant is absent")
+def test_real_photos_recorded_in_a_bag_give_the_masks_of_the_photos(tmp_path):
+    """Real photographs (IUHM, an indoor plant), stored in a bag as raw rgb8 and as their PNG bytes:
+    both give the masks the photos give as a folder."""
+    photos = sorted(IUHM.glob("*.png"))[:2]
+    raw = [(T0 + i * STEP, cv2.imread(str(p))) for i, p in enumerate(photos)]
+    png = [(T0 + i * STEP, p.read_bytes()) for i, p in enumerate(photos)]
+    ref = tmp_path / "ref"
+    assert run(IUHM, "--out", ref, "--method", "dem").exit_code == 0
+    for name, topic, enc, images in (("raw", "/cam/image_raw", "rgb8", raw),
+                                     ("png", "/cam/image_raw/compressed", "png", png)):
+        bag = write_camera_bag(tmp_path / f"{name}.bag", {topic: (enc, images)})
+        out = tmp_path / name
+        r = run(bag, "--out", out, "--method", "dem")
+        assert r.exit_code == 0, r.output
+        for i, p in enumerate(photos):
+            got = read_mask(out / "masks" / f"{frame_name(T0 + i * STEP)}.png")
+            assert np.array_equal(got, read_mask(ref / "masks" / f"{p.stem}.png")) and got.any()
