@@ -281,8 +281,9 @@ def disparity(input: Path = InputArg, out: Path = OutOpt, calib: Optional[Path] 
 def topics(bag: Path = typer.Argument(..., help="A ROS bag: .bag, .bag.active, .mcap, .db3 or a ROS 2 bag folder."),
            left: Optional[str] = LeftOpt, right: Optional[str] = RightOpt):
     """List a bag's topics, types, message counts and rates, and what phenocli uses."""
+    from .bags.camera import first_image_is_colour
     from .bags.reader import Bag
-    from .bags.topics import choose_stereo, summary_rows
+    from .bags.topics import choose_camera, choose_stereo, summary_rows
     try:
         with Bag(bag) as b:
             info = b.info
@@ -290,6 +291,10 @@ def topics(bag: Path = typer.Argument(..., help="A ROS bag: .bag, .bag.active, .
                 stereo = choose_stereo(info, left, right)
             except PhenoError:
                 stereo = None
+            try:         # what phenocli stems would take (the first image of each candidate is looked at)
+                camera = choose_camera(info, None, lambda t: first_image_is_colour(b, t)) if stereo is None else None
+            except PhenoError:
+                camera = None
     except PhenoError as exc:
         _fatal(exc)
     span = (info.end_ns - info.start_ns) / 1e9 if info.start_ns is not None and info.end_ns else 0.0
@@ -297,7 +302,7 @@ def topics(bag: Path = typer.Argument(..., help="A ROS bag: .bag, .bag.active, .
                f"{len(info.topics)} topic(s)")
     for note in info.notes:
         typer.echo(f"  note: {note}")
-    rows = summary_rows(info, stereo)
+    rows = summary_rows(info, stereo, camera)
     if rows:
         wt = max(len(r["topic"]) for r in rows)
         wy = max(len(r["type"]) for r in rows)
@@ -310,7 +315,8 @@ def topics(bag: Path = typer.Argument(..., help="A ROS bag: .bag, .bag.active, .
             typer.echo(f"  {r['topic']:<{wt}}  {r['type']:<{wy}}  {n:>8}  {hz:>8}  {r['use']}")
         typer.echo(f"  mean_hz: messages over the bag's {span:.1f} s")
     if stereo is None:
-        typer.echo("  no stereo pair found from the topic names: name one with --left/--right")
+        typer.echo("  no stereo pair found from the topic names: name one with --left/--right"
+                   + (f"; phenocli stems would take the camera {camera}" if camera else ""))
 
 
 @app.command()
@@ -369,27 +375,25 @@ def stems(input: Path = typer.Argument(..., help="Folder of colour images (or it
           force: bool = ForceOpt, quiet: bool = QuietOpt):
     """Tomato main and lateral stems at night: duality-edge method, Mask R-CNN, cascade, hybrid."""
     from .stems.from_bags import run_stems_on_bags, stems_bags
-    from .stems.stage import parse_dem_params, parse_methods, run_stems
+    from .stems.stage import parse_dem_params, parse_methods, prepare_stems, run_prepared
+    log = lambda t: typer.echo(t, err=True)   # noqa: E731
     try:
         methods = parse_methods(method)
-        args = dict(truth=truth, overlays=overlays, maskrcnn=maskrcnn, cascade=cascade, score_threshold=min_score,
-                    dem_params=parse_dem_params(dem_param or []), force=force, progress=not quiet, command=sys.argv)
-        bags = stems_bags(input)
+        bags = stems_bags(input, log)
+        if bags is None and input.exists() and (topic is not None or start is not None or end is not None or every != 1):
+            raise PhenoError(input, "--topic, --start, --end and --every are for bags, and this is a folder of images")
+        setup = prepare_stems(methods, truth=truth, overlays=overlays, maskrcnn=maskrcnn, cascade=cascade,
+                              score_threshold=min_score, dem_params=parse_dem_params(dem_param or []), force=force,
+                              progress=not quiet, command=sys.argv)
         if bags is None:
-            if topic is not None or start is not None or end is not None or every != 1:
-                raise PhenoError(input, "--topic, --start, --end and --every are for bags, and this is a folder of images")
-            res = run_stems(input, out, methods, **args)
-        else:
-            batch = run_stems_on_bags(bags, input, out, _bag_options(None, None, None, start, end, every, 0.0, quiet),
-                                      topic, lambda t: typer.echo(t, err=True), methods=methods, **args)
+            raise typer.Exit(_stems_summary(run_prepared(setup, input, out), out))
+        codes = []
+        batch = run_stems_on_bags(bags, input, out, _bag_options(None, None, None, start, end, every, 0.0, quiet),
+                                  topic, setup, log,
+                                  done=lambda r: codes.append(_stems_summary(r.result, r.out)) if r.result else None)
     except PhenoError as exc:
         _fatal(exc)
-    if bags is None:
-        raise typer.Exit(_stems_summary(res, out))
-    worst = 0
-    for r in batch.runs:
-        if r.result is not None:
-            worst = max(worst, _stems_summary(r.result, r.out))
+    worst = max(codes, default=0)
     if not batch.single:
         typer.echo(f"{batch.processed} of {len(batch.runs)} bag(s) processed → {out}")
         if batch.failures_csv is not None:

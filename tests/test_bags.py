@@ -845,3 +845,36 @@ def test_a_bag_is_not_extracted_into_a_folder_a_run_did_not_make(tmp_path):
     r = CliRunner().invoke(app, ["disparity", str(p), "--out", str(other), "-q"])
     assert r.exit_code == 2 and f"{other / 'frames.csv'}: not written by a phenocli run" in r.output
     assert sorted(x.name for x in other.iterdir()) == ["frames.csv"]          # nothing extracted into it
+
+
+# regressions from the review of stems on bags (shared with stereo extraction)
+
+def test_other_topics_or_a_rewritten_bag_under_the_same_stamps_replace_the_frames(tmp_path):
+    fr, other = frames(3, seed=1), frames(3, seed=2)          # same stamps, other pixels
+    bag = tmp_path / "d.bag"
+    write_stereo_bag(bag, fr, cameras=cameras())
+    out = tmp_path / "out"
+    assert extract(bag, out, ExtractOptions()).written == 3
+    write_stereo_bag(tmp_path / "again.bag", other, cameras=cameras()).replace(bag)   # the same bag written again
+    res = extract(bag, out, ExtractOptions())
+    assert (res.written, res.existing) == (3, 0)
+    for f in other:
+        assert np.array_equal(read_png(out / "left" / f"{frame_name(f.stamp_ns)}.png"), f.left)
+        assert np.array_equal(read_png(out / "right" / f"{frame_name(f.stamp_ns)}.png"), f.right)
+    bag.touch()                                                # read again, nothing to rewrite
+    res = extract(bag, out, ExtractOptions())
+    assert (res.written, res.existing) == (0, 3)
+
+
+def test_a_ros2_bag_folder_named_like_a_ros1_bag_opens(tmp_path):
+    fr = frames(2)
+    p = write_stereo_bag(tmp_path / "night.bag", fr, storage="mcap", cameras=cameras())
+    assert p.is_dir()
+    with Bag(p) as b:
+        assert b.info.kind == "ros2" and b.info.topics["/stereo/left/image_rect_color"].count == 2
+    assert extract(p, tmp_path / "out", ExtractOptions()).frames == 2
+
+
+def test_negative_start_and_end_are_refused():
+    assert any("--start must be >= 0" in e for e in ExtractOptions(start_s=-1.0).check())
+    assert any("--end must be > 0" in e for e in ExtractOptions(end_s=0.0).check())

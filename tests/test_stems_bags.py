@@ -5,6 +5,7 @@ bags. The bags are written here (phenocli.bags.writer), so what they hold is kno
 from __future__ import annotations
 
 import json
+import shutil
 from pathlib import Path
 
 import cv2
@@ -73,7 +74,7 @@ def test_stems_on_a_bag_gives_the_masks_of_its_images_as_a_folder(tmp_path, stor
     assert got.iloc[-1]["f1"] > 0.8
     # a rerun neither reads the bag again nor redoes a mask
     r = run(bag, "--out", out, "--method", "dem", "--truth", truth)
-    assert r.exit_code == 0 and "3 reused" in r.output and "bag not read again" in r.output, r.output
+    assert r.exit_code == 0 and "3 reused" in r.output and r.output.count("the bag was not read again") == 1, r.output
 
 
 def test_every_and_window_select_images_and_a_rerun_follows_them(tmp_path):
@@ -126,8 +127,11 @@ def test_grey_images_are_refused_and_recorded(tmp_path):
     grey = [(T0 + i * STEP, cv2.cvtColor(scene(i)[0], cv2.COLOR_BGR2GRAY)) for i in range(2)]
     bag = write_camera_bag(tmp_path / "grey.bag", {"/cam/image_mono": ("mono8", grey)})
     r = run(bag, "--out", tmp_path / "o", "--method", "dem")
+    assert r.exit_code == 2 and r.output.count("\n") == 1, r.output
+    assert "no colour camera: its camera images are grey (/cam/image_mono)" in r.output
+    r = run(bag, "--out", tmp_path / "o", "--method", "dem", "--topic", "/cam/image_mono")
     last = r.output.strip().splitlines()[-1]
-    assert r.exit_code == 2 and "no colour images extracted" in last and "mono8 is a grey image" in last, r.output
+    assert r.exit_code == 2 and "no colour images extracted from /cam/image_mono: mono8 is a grey image" in last, r.output
     # one grey image among colour ones: recorded in the run's failures.csv, the others are run
     mixed = [(T0, scene(0)[0]), (T0 + STEP, grey[1][1]), (T0 + 2 * STEP, scene(2)[0])]
     bag = write_camera_bag(tmp_path / "mixed.bag", {"/cam/image_raw": ("jpeg", mixed)})
@@ -211,3 +215,114 @@ def test_real_photos_recorded_in_a_bag_give_the_masks_of_the_photos(tmp_path):
         for i, p in enumerate(photos):
             got = read_mask(out / "masks" / f"{frame_name(T0 + i * STEP)}.png")
             assert np.array_equal(got, read_mask(ref / "masks" / f"{p.stem}.png")) and got.any()
+
+
+# regressions from the review of stems on bags
+
+def test_another_topic_under_the_same_stamps_replaces_the_images_and_masks(tmp_path):
+    front = [(T0 + i * STEP, scene(i)[0]) for i in range(3)]
+    back = [(T0 + i * STEP, np.ascontiguousarray(scene(i)[0][:, ::-1])) for i in range(3)]   # the stems elsewhere
+    bag = write_camera_bag(tmp_path / "two.bag", {"/front/color/image_raw": ("bgr8", front),
+                                                   "/back/color/image_raw": ("bgr8", back)})
+    out = tmp_path / "out"
+    assert run(bag, "--out", out, "--method", "dem", "--topic", "/front/color/image_raw").exit_code == 0
+    r = run(bag, "--out", out, "--method", "dem", "--topic", "/back/color/image_raw")
+    assert r.exit_code == 0 and "0 reused" in r.output, r.output
+    ref = tmp_path / "ref"
+    (tmp_path / "backs").mkdir()
+    for stamp, img in back:
+        cv2.imwrite(str(tmp_path / "backs" / f"{frame_name(stamp)}.png"), img)
+        assert np.array_equal(cv2.imread(str(out / "frames" / "images" / f"{frame_name(stamp)}.png")), img)
+    assert run(tmp_path / "backs", "--out", ref, "--method", "dem").exit_code == 0
+    for stamp, _ in back:
+        name = f"{frame_name(stamp)}.png"
+        assert np.array_equal(read_mask(out / "masks" / name), read_mask(ref / "masks" / name))
+
+
+def test_a_grey_stereo_pair_does_not_hide_the_colour_camera(tmp_path):
+    grey = [(T0, cv2.cvtColor(scene(0)[0], cv2.COLOR_BGR2GRAY))]
+    bag = write_camera_bag(tmp_path / "robot.bag", {"/stereo/left/image_raw": ("mono8", grey),
+                                                     "/stereo/right/image_raw": ("mono8", grey),
+                                                     COLOUR: ("rgb8", [(T0, scene(0)[0])])})
+    r = run(bag, "--out", tmp_path / "o", "--method", "dem")
+    assert r.exit_code == 0, r.output
+    assert json.loads((tmp_path / "o" / "run.json").read_text())["source"]["topic"] == COLOUR
+
+
+def test_repeated_stamps_give_each_image_its_own_file_whatever_the_window(tmp_path):
+    # a camera whose clock was never set: every header stamp is 0; record times tell them apart
+    imgs = [scene(i)[0] for i in range(4)]
+    out = tmp_path / "out"
+    bag = tmp_path / "clock.bag"
+    from phenocli.bags.writer import _Out, image_message
+    w = _Out(bag, "ros1")
+    for i, img in enumerate(imgs):
+        w.write("/cam/image_color", image_message(w, img, "bgr8", 0, "cam"), T0 + i * STEP)
+    w.close()
+    for start, want in ((None, imgs), (0.3, imgs[2:]), (None, imgs)):
+        r = run(*[bag, "--out", out, "--method", "dem"] + (["--start", start] if start is not None else []))
+        assert r.exit_code == 0, r.output
+        files = sorted((out / "frames" / "images").iterdir())
+        got = [cv2.imread(str(f)) for f in files]
+        # each image of the window once, whichever name it had in the run before
+        assert len(got) == len(want) and all(any(np.array_equal(g, w) for g in got) for w in want)
+        for f, img in zip(files, got):      # and its mask is its own
+            ref = tmp_path / f"ref_{f.stem}"
+            (ref / "images").mkdir(parents=True)
+            cv2.imwrite(str(ref / "images" / "x.png"), img)
+            assert run(ref / "images", "--out", ref / "out", "--method", "dem").exit_code == 0
+            assert np.array_equal(read_mask(out / "masks" / f"{f.stem}.png"), read_mask(ref / "out" / "masks" / "x.png"))
+            shutil.rmtree(ref)
+
+
+def test_a_folder_of_bags_with_a_stray_image_runs_the_bags(tmp_path):
+    drives = tmp_path / "drives"
+    drives.mkdir()
+    realsense_bag(drives / "row1.bag", n=2)
+    cv2.imwrite(str(drives / "preview.png"), scene(0)[0])
+    r = run(drives, "--out", tmp_path / "out", "--method", "dem")
+    assert r.exit_code == 0 and "1 image(s) are not run" in r.output, r.output
+    assert len(list((tmp_path / "out" / "row1" / "masks").glob("*.png"))) == 2
+
+
+def test_bad_settings_are_found_before_any_bag_is_read(tmp_path):
+    drives = tmp_path / "drives"
+    drives.mkdir()
+    realsense_bag(drives / "row1.bag", n=2)
+    realsense_bag(drives / "row2.bag", n=2)
+    for extra, text in ((["--truth", tmp_path / "nope"], "truth folder does not exist"),
+                        (["--min-score", "3"], "--min-score must be between 0 and 1"),
+                        (["--every", "0"], "--every must be"), (["--start", "-1"], "--start must be >= 0")):
+        r = run(drives, "--out", tmp_path / "out", "--method", "dem", *extra)
+        assert r.exit_code == 2 and text in r.output and r.output.count("\n") == 1, r.output
+        assert not (tmp_path / "out").exists()
+
+
+def test_an_out_that_cannot_take_the_run_is_one_line(tmp_path):
+    bag = realsense_bag(tmp_path / "rs.bag", n=1)
+    afile = tmp_path / "notes.txt"
+    afile.write_text("mine")
+    r = run(bag, "--out", afile, "--method", "dem")
+    assert r.exit_code == 2 and "--out exists and is not a folder" in r.output and r.output.count("\n") == 1
+    # the user's own images where a bag's would go
+    (tmp_path / "mine" / "frames" / "images").mkdir(parents=True)
+    cv2.imwrite(str(tmp_path / "mine" / "frames" / "images" / "a.png"), scene(0)[0])
+    r = run(bag, "--out", tmp_path / "mine", "--method", "dem")
+    assert r.exit_code == 2 and "stems_state.json" in r.output and (tmp_path / "mine" / "frames" / "images" / "a.png").exists()
+    # a folder of bags into a folder whose failures.csv is the user's
+    drives = tmp_path / "drives"
+    drives.mkdir()
+    realsense_bag(drives / "row1.bag", n=1)
+    (tmp_path / "theirs").mkdir()
+    (tmp_path / "theirs" / "failures.csv").write_text("plot,reason\n3,flooded\n")
+    r = run(drives, "--out", tmp_path / "theirs", "--method", "dem")
+    assert r.exit_code == 2 and "is not the failures.csv of a folder of bags" in r.output, r.output
+    assert (tmp_path / "theirs" / "failures.csv").read_text() == "plot,reason\n3,flooded\n"
+
+
+def test_topics_names_the_camera_stems_would_take(tmp_path):
+    bag = realsense_bag(tmp_path / "rs.bag", n=1)
+    r = CliRunner().invoke(app, ["topics", str(bag)])
+    assert r.exit_code == 0, r.output
+    row = next(line for line in r.output.splitlines() if line.strip().startswith(COLOUR))
+    assert row.rstrip().endswith("camera (stems)") and f"phenocli stems would take the camera {COLOUR}" in r.output

@@ -60,6 +60,31 @@ def run_names(bags: list[Path]) -> list[str]:
     return [n if names.count(n) == 1 else b.name for n, b in zip(names, bags)]
 
 
+def extraction_losses(res: ExtractResult, failures_csv: Path, what: str = "frame(s)") -> list[str]:
+    """What an extraction could not give: the bag's damage and the number of ``what`` not decoded."""
+    return ([res.damage] if res.damage else []) + \
+        ([f"{len(res.failures)} {what} not decoded (see {failures_csv})"] if res.failures else [])
+
+
+BATCH_FAILURES = ["source", "stage", "problem"]
+
+
+def check_batch_out(out: Path) -> None:
+    """PhenoError naming ``out`` when it cannot be a folder of bags' runs: a file, or a folder whose
+    failures.csv a batch did not write (a batch replaces it, or removes it when nothing fails)."""
+    from ..atomic import check_out_folder
+    check_out_folder(out)
+    f = Path(out) / "failures.csv"
+    if f.is_file():
+        try:
+            header = f.read_text(errors="replace").splitlines()[:1]
+        except OSError:
+            header = []
+        if header != [",".join(BATCH_FAILURES)]:
+            raise PhenoError(f, "is not the failures.csv of a folder of bags (source, stage, problem), and a "
+                                "run would replace it: give another --out")
+
+
 def prepare_bags(bags: list[Path], out: Path, opts: ExtractOptions, single: bool,
                  log: Callable[[str], None], needs_calibration: bool = True) -> list[BagRun]:
     """Extract every bag; a bag that fails is kept with its problem (PhenoError when it is the only one).
@@ -68,6 +93,11 @@ def prepare_bags(bags: list[Path], out: Path, opts: ExtractOptions, single: bool
     pipeline that reads depth (``needs_calibration``); detect and segment take its frames as they are.
     """
     runs = []
+    if single:
+        from ..atomic import check_out_folder
+        check_out_folder(out)
+    else:
+        check_batch_out(out)
     for bag, name in zip(bags, run_names(bags)):
         run_out = out if single else out / name
         try:
@@ -87,10 +117,8 @@ def prepare_bags(bags: list[Path], out: Path, opts: ExtractOptions, single: bool
         for note in res.notes:
             log(f"  note: {note}")
         warning = damage = None
-        if res.damage or res.failures:
-            parts = ([res.damage] if res.damage else []) + \
-                    ([f"{len(res.failures)} frame(s) not decoded (see {run_out / 'frames' / 'failures.csv'})"]
-                     if res.failures else [])
+        parts = extraction_losses(res, run_out / "frames" / "failures.csv")
+        if parts:
             damage = f"{'; '.join(parts)}; the {res.frames} frame(s) extracted were processed"
             warning = f"{bag}: {damage}"
             log(f"phenocli: {warning}")
@@ -105,7 +133,7 @@ def write_batch_failures(out: Path, rows: list[tuple[str, str, str]]) -> Path | 
         if path.exists():
             path.unlink()
         return None
-    atomic_write_csv(pd.DataFrame(rows, columns=["source", "stage", "problem"]), path)
+    atomic_write_csv(pd.DataFrame(rows, columns=BATCH_FAILURES), path)
     return path
 
 

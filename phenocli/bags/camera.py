@@ -4,9 +4,9 @@ Writes ``OUT/images/NAME.ext`` for each image message of one topic (:func:`.topi
 in the window and sampling asked for, ``OUT/stamps.csv`` (frame, stamp_ns), ``OUT/failures.csv``
 (frame, problem) for images that could not be decoded or are not in colour, and
 ``OUT/extract.json`` (provenance). Names, payloads and reruns are as for stereo extraction
-(:mod:`.extract`): NAME is the header stamp, compressed payloads are written as they are, files
-already there are not rewritten, a bag unchanged since the last extraction is not read again, and
-OUT ends up holding exactly the images this run selects.
+(:mod:`.extract`): NAME is the header stamp, compressed payloads are written as they are, a file
+already there is rewritten only where its bytes differ, a bag unchanged since the last extraction
+is not read again, and OUT ends up holding exactly the images this run selects.
 """
 
 from __future__ import annotations
@@ -20,13 +20,13 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from ..atomic import atomic_write_bytes
 from ..errors import PhenoError
 from ..reports import atomic_write_csv, atomic_write_json
 from . import images as img_codec
 from . import topics as tp
-from .extract import (ExtractOptions, ExtractResult, _check_owner, _existing, _fingerprint, _image_bytes,
-                      _options, _provenance, _stamp_ns, _what_it_selects, frame_name)
+from .extract import (ExtractOptions, ExtractResult, _check_owner, _fingerprint, _image_bytes, _options, _provenance,
+                      _stamp_ns, _what_it_selects, check_start, choose_topics, replayed, unique_name,
+                      write_if_changed)
 from .reader import Bag
 
 IMAGES = "images"
@@ -37,31 +37,38 @@ def _unchanged(out: Path, bag_path: Path, opts: ExtractOptions, topic: str | Non
     topic asked for nor phenocli have changed; None when the bag must be read again."""
     try:
         prov = json.loads((out / "extract.json").read_text())
-        before = prov["result"]
-        if (prov.get("fingerprint") != _fingerprint(bag_path, opts) or prov.get("topic_asked") != topic
+        if (prov.get("fingerprint") != _fingerprint(bag_path, opts) or prov.get("topic_asked", "-") != topic
                 or _what_it_selects(prov["options"]) != _what_it_selects(_options(opts))):
             return None
         present = {f.stem for f in (out / IMAGES).iterdir() if f.is_file()}
         names = pd.read_csv(out / "stamps.csv", dtype={"frame": str}, keep_default_na=False)["frame"]
-        if len(present) != before["frames"] or set(names) != present:
+        if len(present) != prov["result"]["frames"] or set(names) != present:
             return None
-        res = ExtractResult(**{k: v for k, v in before.items() if k in ExtractResult.__dataclass_fields__})
+        return replayed(prov["result"], bag_path, out)
     except (OSError, ValueError, KeyError, TypeError):
         return None
-    res.bag, res.out = Path(bag_path), out
-    res.failures = [tuple(f) for f in res.failures]
-    res.existing, res.written = res.existing + res.written, 0
-    res.notes = list(res.notes) + ["unchanged since the last extraction: the bag was not read again"]
-    return res
+
+
+def first_image_is_colour(bag: Bag, topic: str) -> bool | None:
+    """Whether the first image of ``topic`` is in colour; None when there is none or it cannot be decoded."""
+    for m in bag.messages([topic]):
+        try:
+            msg = bag.decode(m)
+            arr = img_codec.image_to_array(msg) if m.msgtype == tp.IMAGE else img_codec.compressed_to_array(msg)
+        except (PhenoError, img_codec.ImageDecodeError):
+            return None
+        return img_codec.is_colour(arr)
+    return None
 
 
 def extract_camera(bag_path: Path | str, out: Path | str, opts: ExtractOptions | None = None,
                    topic: str | None = None, log: Callable[[str], None] | None = None) -> ExtractResult:
     """Extract one camera's colour images of a bag into ``out/images/``; return what was written.
 
-    ``topic`` names the image topic (default: :func:`.topics.choose_camera`); ``opts`` gives the
-    window (``start_s``/``end_s``), ``every`` and the format of raw images, and its stereo and
-    position fields are not used. The result's ``left_topic`` is the camera's topic and
+    ``topic`` names the image topic (default: :func:`.topics.choose_camera`, which looks at each
+    candidate's first image to pass over grey ones); ``opts`` gives the window
+    (``start_s``/``end_s``), ``every``, the format of raw images and the progress bar, and its
+    stereo and position fields are not used. The result's ``left_topic`` is the camera's topic and
     ``right_topic`` is empty. PhenoError (one line, naming the bag) for a bag that cannot be
     opened, a topic that is not there, an OUT holding another bag's images or bad options; an image
     that cannot be decoded or is grey is a row of failures.csv; damage part-way through ends the
@@ -76,62 +83,52 @@ def extract_camera(bag_path: Path | str, out: Path | str, opts: ExtractOptions |
     _check_owner(out, Path(bag_path))
     again = _unchanged(out, Path(bag_path), opts, topic)
     if again is not None:
-        log(f"extract: {again.frames} image(s) in {out / IMAGES}, unchanged since the last extraction "
-            f"(bag not read again)")
+        log(f"extract: {again.frames} image(s) of {again.left_topic} in {out / IMAGES}")   # the notes say why
         return again
     with Bag(bag_path) as bag:
         info = bag.info
-        try:
-            camera = tp.choose_camera(info, topic)
-        except PhenoError:
-            damage = next((n for n in info.notes if n.startswith("damaged")), None)
-            if damage and not any(t.msgtype in (tp.IMAGE, tp.COMPRESSED) for t in info.topics.values()):
-                raise PhenoError(bag.path, f"{damage}, before any image message") from None
-            raise
+        camera = choose_topics(bag, lambda i: tp.choose_camera(i, topic, lambda t: first_image_is_colour(bag, t)))
         res = ExtractResult(Path(bag_path), out, camera, "")
-        t0 = info.start_ns or 0
-        if opts.start_s is not None and info.end_ns is not None and t0 + int(opts.start_s * 1e9) >= info.end_ns:
-            raise PhenoError(bag.path, f"--start {opts.start_s:g} s is at or after the end of the bag, which spans "
-                                       f"{(info.end_ns - t0) / 1e9:.1f} s")
+        check_start(bag, opts)
         res.notes += [n for n in info.notes if not n.startswith("damaged")]
+        t0 = info.start_ns or 0
         lo = None if opts.start_s is None else t0 + int(opts.start_s * 1e9)
         hi = None if opts.end_s is None else t0 + int(opts.end_s * 1e9)
         (out / IMAGES).mkdir(parents=True, exist_ok=True)
         kept: list[tuple[str, int]] = []
         used: set[str] = set()
-        index = 0
+        bar = None
+        if opts.progress:
+            from tqdm import tqdm
+            bar = tqdm(total=info.topics[camera].count, unit="image", desc=f"extract {Path(bag_path).name}",
+                       dynamic_ncols=True)
+        bag.damage = None          # looking at the candidates' first images may have met the damage
         for m in bag.messages([camera], lo, hi):
+            if bar is not None:
+                bar.update(1)
             try:
                 msg = bag.decode(m)
             except PhenoError as exc:
                 res.failures.append((str(m.log_ns), str(exc)))
                 continue
             stamp = _stamp_ns(msg)
-            name = frame_name(stamp)
-            if name in used:          # an unset or frozen camera clock repeats stamps
-                k = 1
-                while f"{name}_{k}" in used:
-                    k += 1
-                name = f"{name}_{k}"
-                if not any(n.startswith("header stamps repeat") for n in res.notes):
-                    res.notes.append("header stamps repeat: images with the same stamp get a _N suffix")
-            used.add(name)
-            index += 1
+            name = unique_name(stamp, m.log_ns, used, res.notes)
             res.pairs += 1
-            if (index - 1) % opts.every:
+            if (res.pairs - 1) % opts.every:
                 res.sampled_out += 1
                 continue
-            if _existing(out / IMAGES, name) is not None:
-                res.existing += 1
-            else:
-                try:
-                    data, ext = _image_bytes(msg, m.msgtype, opts.image_format, colour=True)
-                except img_codec.ImageDecodeError as exc:
-                    res.failures.append((name, f"{camera}: {exc}"))
-                    continue
-                atomic_write_bytes(out / IMAGES / f"{name}{ext}", data)
+            try:
+                data, ext = _image_bytes(msg, m.msgtype, opts.image_format, colour=True)
+            except img_codec.ImageDecodeError as exc:
+                res.failures.append((name, str(exc)))
+                continue
+            if write_if_changed(out / IMAGES, name, data, ext):
                 res.written += 1
+            else:
+                res.existing += 1
             kept.append((name, stamp))
+        if bar is not None:
+            bar.close()
         res.damage = bag.damage or next((n for n in info.notes if n.startswith("damaged")), None)
         if res.damage:
             res.notes = [n for n in res.notes if res.damage not in n]
@@ -141,7 +138,7 @@ def extract_camera(bag_path: Path | str, out: Path | str, opts: ExtractOptions |
     for f in removed:
         f.unlink()
     if removed:
-        res.notes.append(f"removed {len(removed)} image(s) an earlier run wrote that this window and sampling leave out")
+        res.notes.append(f"removed {len(removed)} image(s) an earlier run wrote that this run does not select")
     kept.sort(key=lambda k: k[1])
     atomic_write_csv(pd.DataFrame({"frame": [n for n, _ in kept],
                                    "stamp_ns": np.array([s for _, s in kept], np.int64)}), out / "stamps.csv")
@@ -151,6 +148,6 @@ def extract_camera(bag_path: Path | str, out: Path | str, opts: ExtractOptions |
         os.remove(out / "failures.csv")
     atomic_write_json(_provenance(res, opts, bag_path, info, time.time() - t_start) | {"topic_asked": topic},
                       out / "extract.json")
-    log(f"extract: {res.frames} image(s) of {camera} in {out / IMAGES} ({res.written} new, {res.existing} "
-        f"already there) from {res.pairs} message(s)")
+    log(f"extract: {res.frames} image(s) of {camera} in {out / IMAGES} ({res.written} new or changed, "
+        f"{res.existing} already there) from {res.pairs} message(s)")
     return res

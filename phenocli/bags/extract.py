@@ -8,7 +8,8 @@ stamp, ``OUT/disparity/NAME.npy`` where the bag carries a ``stereo_msgs/Disparit
 ``NAME.plots.csv`` or ``plots.csv`` beside the bag, and ``OUT/extract.json`` (provenance).
 
 Frame names are the left image's header stamp, ``SECONDS_NANOSECONDS``, so they sort in time and
-stay the same whatever window or sampling a rerun uses; files already there are not rewritten.
+stay the same whatever window or sampling a rerun uses; a file already there is rewritten only
+where the bag now holds other bytes for it (another topic, a bag written again).
 CompressedImage payloads are written as they are (no re-encoding), raw images as PNG, so the
 folder holds the bag's pixels exactly.
 
@@ -67,6 +68,10 @@ class ExtractOptions:
             errs.append("--min-travel-m must be >= 0")
         if self.tolerance_s <= 0:
             errs.append("--tolerance must be > 0 seconds")
+        if self.start_s is not None and self.start_s < 0:
+            errs.append("--start must be >= 0 seconds (from the bag's first message)")
+        if self.end_s is not None and self.end_s <= 0:
+            errs.append("--end must be > 0 seconds (from the bag's first message)")
         if self.start_s is not None and self.end_s is not None and self.end_s <= self.start_s:
             errs.append("--end must be after --start")
         if self.position not in ("auto", "navsat", "odometry", "tf", "none"):
@@ -109,6 +114,63 @@ def frame_name(stamp_ns: int) -> str:
 def _stamp_ns(msg) -> int:
     s = msg.header.stamp
     return int(s.sec) * 1_000_000_000 + int(getattr(s, "nanosec", getattr(s, "nsec", 0)))
+
+
+def unique_name(stamp_ns: int, log_ns: int, used: set[str], notes: list[str]) -> str:
+    """A frame's name: its header stamp (:func:`frame_name`), or where an earlier image of this run
+    had that stamp (an unset or frozen camera clock) the stamp and the record time,
+    ``STAMP_rRECORD``, which stay the same whatever window a rerun reads. Added to ``used``; the
+    first repeat adds a note."""
+    name = frame_name(stamp_ns)
+    if name in used:
+        base = name = f"{name}_r{frame_name(log_ns)}"
+        k = 1
+        while name in used:          # recorded at the same nanosecond too
+            name = f"{base}_{k}"
+            k += 1
+        if not any(n.startswith("header stamps repeat") for n in notes):
+            notes.append("header stamps repeat: an image with the stamp of an earlier one is named "
+                         "STAMP_rRECORD, with its record time")
+    used.add(name)
+    return name
+
+
+def write_if_changed(folder: Path, name: str, data: bytes, ext: str) -> bool:
+    """Write ``folder/NAME.ext`` unless it holds these bytes already (removing NAME's files of other
+    extensions); True when written. A bag written again with other pixels under the same stamps,
+    or another topic of the same camera clock, replaces what an earlier run wrote."""
+    target = folder / f"{name}{ext}"
+    for other in (".png", ".jpg", ".tif"):
+        if other != ext and (folder / f"{name}{other}").exists():
+            (folder / f"{name}{other}").unlink()
+    if target.is_file() and target.stat().st_size == len(data) and target.read_bytes() == data:
+        return False
+    atomic_write_bytes(target, data)
+    return True
+
+
+def choose_topics(bag: Bag, choose: Callable):
+    """``choose(bag.info)``; where it fails on a bag so damaged that no image topic was read, the
+    PhenoError says that instead."""
+    try:
+        return choose(bag.info)
+    except PhenoError:
+        damage = next((n for n in bag.info.notes if n.startswith("damaged")), None)
+        if damage and not any(t.msgtype in (tp.IMAGE, tp.COMPRESSED) for t in bag.info.topics.values()):
+            raise PhenoError(bag.path, f"{damage}, before any image message") from None
+        raise
+
+
+def check_start(bag: Bag, opts: ExtractOptions) -> None:
+    """PhenoError when ``--start`` lies at or after the end of (what can be read of) the bag."""
+    info = bag.info
+    if opts.start_s is not None and info.start_ns is not None and info.end_ns is not None \
+            and int(opts.start_s * 1e9) >= info.end_ns - info.start_ns:
+        damage = next((n for n in info.notes if n.startswith("damaged")), None)
+        span = f"{(info.end_ns - info.start_ns) / 1e9:.1f} s"
+        raise PhenoError(bag.path, f"--start {opts.start_s:g} s is at or after the end of the bag, which spans {span}"
+                                   if damage is None else f"--start {opts.start_s:g} s is at or after the end of "
+                                   f"what can be read of the bag ({span}; it is {damage})")
 
 
 # ---------------------------------------------------------------------------------------------
@@ -345,14 +407,6 @@ def _image_bytes(msg, msgtype: str, image_format: str, colour: bool = False) -> 
     return buf.tobytes(), "." + image_format
 
 
-def _existing(folder: Path, name: str) -> Path | None:
-    for ext in (".png", ".jpg", ".tif"):
-        p = folder / f"{name}{ext}"
-        if p.exists():
-            return p
-    return None
-
-
 def _check_owner(out: Path, bag_path: Path) -> None:
     """Refuse an OUT that holds another bag's frames: mixing two drives would corrupt the counts."""
     prov = out / "extract.json"
@@ -399,25 +453,13 @@ def extract(bag_path: Path | str, out: Path | str, opts: ExtractOptions | None =
     _check_owner(out, Path(bag_path))
     again = _unchanged(out, Path(bag_path), opts)
     if again is not None:
-        log(f"extract: {again.frames} frame(s) in {out}, unchanged since the last extraction (bag not read again)")
+        log(f"extract: {again.frames} frame(s) in {out}")     # its notes say why the bag was not read
         return again
     with Bag(bag_path) as bag:
         info = bag.info
-        try:
-            left_t, right_t = tp.choose_stereo(info, opts.left, opts.right)
-        except PhenoError:
-            damage = next((n for n in info.notes if n.startswith("damaged")), None)
-            if damage and not any(t.msgtype in (tp.IMAGE, tp.COMPRESSED) for t in info.topics.values()):
-                raise PhenoError(bag.path, f"{damage}, before any image message") from None
-            raise
+        left_t, right_t = choose_topics(bag, lambda i: tp.choose_stereo(i, opts.left, opts.right))
         res = ExtractResult(Path(bag_path), out, left_t, right_t)
-        if opts.start_s is not None and info.start_ns is not None and info.end_ns is not None \
-                and int(opts.start_s * 1e9) >= info.end_ns - info.start_ns:
-            damage = next((n for n in info.notes if n.startswith("damaged")), None)
-            span = f"{(info.end_ns - info.start_ns) / 1e9:.1f} s"
-            raise PhenoError(bag.path, f"--start {opts.start_s:g} s is at or after the end of the bag, which spans {span}"
-                                       if damage is None else f"--start {opts.start_s:g} s is at or after the end of "
-                                       f"what can be read of the bag ({span}; it is {damage})")
+        check_start(bag, opts)
         res.notes += [n for n in info.notes if not n.startswith("damaged")]   # damage is reported once, below
         infos = _camera_infos(bag, {"left": tp.camera_info_for(info, left_t),
                                     "right": tp.camera_info_for(info, right_t)}, res.notes)
@@ -479,15 +521,7 @@ def extract(bag_path: Path | str, out: Path | str, opts: ExtractOptions | None =
             nonlocal pair_index, last_kept_pos
             pair_index += 1
             res.pairs += 1
-            name = frame_name(stamp)
-            if name in used_names:        # header stamps repeat (an unset or frozen camera clock)
-                k = 1
-                while f"{name}_{k}" in used_names:
-                    k += 1
-                name = f"{name}_{k}"
-                if not any(n.startswith("header stamps repeat") for n in res.notes):
-                    res.notes.append("header stamps repeat: frames with the same stamp get a _N suffix")
-            used_names.add(name)
+            name = unique_name(stamp, log_ns, used_names, res.notes)
             if (pair_index - 1) % opts.every:
                 res.sampled_out += 1
                 return
@@ -498,23 +532,22 @@ def extract(bag_path: Path | str, out: Path | str, opts: ExtractOptions | None =
                         res.sampled_out += 1
                         return
                     last_kept_pos = p
-            if _existing(out / "left", name) is not None and _existing(out / "right", name) is not None:
-                res.existing += 1
-            else:
-                try:
-                    lbytes, lext = _image_bytes(lmsg[1], lmsg[0], opts.image_format)
-                except img_codec.ImageDecodeError as exc:
-                    res.failures.append((name, f"{left_t}: {exc}"))
-                    return
-                try:
-                    rbytes, rext = _image_bytes(rmsg[1], rmsg[0], opts.image_format)
-                except img_codec.ImageDecodeError as exc:
-                    res.failures.append((name, f"{right_t}: {exc}"))
-                    return
-                # right first: a frame counts as there once its left image exists
-                atomic_write_bytes(out / "right" / f"{name}{rext}", rbytes)
-                atomic_write_bytes(out / "left" / f"{name}{lext}", lbytes)
+            try:
+                lbytes, lext = _image_bytes(lmsg[1], lmsg[0], opts.image_format)
+            except img_codec.ImageDecodeError as exc:
+                res.failures.append((name, f"{left_t}: {exc}"))
+                return
+            try:
+                rbytes, rext = _image_bytes(rmsg[1], rmsg[0], opts.image_format)
+            except img_codec.ImageDecodeError as exc:
+                res.failures.append((name, f"{right_t}: {exc}"))
+                return
+            # right first: a frame counts as there once its left image exists
+            changed = write_if_changed(out / "right", name, rbytes, rext)
+            if write_if_changed(out / "left", name, lbytes, lext) or changed:
                 res.written += 1
+            else:
+                res.existing += 1
             kept.append((name, stamp))
             if disp_t:
                 d = nearest(pending_disp, stamp)
@@ -686,13 +719,20 @@ def _unchanged(out: Path, bag_path: Path, opts: ExtractOptions) -> ExtractResult
         # every frame still there (a deleted one is written again), frames.csv naming only those
         if len(present) != before["frames"] or not set(names) <= present or disparities != before["disparities"]:
             return None
-        res = ExtractResult(**{k: v for k, v in before.items() if k in ExtractResult.__dataclass_fields__})
+        return replayed(before, bag_path, out)
     except (OSError, ValueError, KeyError, TypeError):
         return None
+
+
+def replayed(before: dict, bag_path: Path, out: Path) -> ExtractResult:
+    """The result extract.json recorded, as a rerun that read nothing: every frame already there,
+    the notes about the bag kept and those about what that run did (removals) left out."""
+    res = ExtractResult(**{k: v for k, v in before.items() if k in ExtractResult.__dataclass_fields__})
     res.bag, res.out = Path(bag_path), out
     res.failures = [tuple(f) for f in res.failures]
     res.existing, res.written = res.existing + res.written, 0
-    res.notes = list(res.notes) + ["unchanged since the last extraction: the bag was not read again"]
+    res.notes = [n for n in res.notes if not n.startswith("removed ")] + \
+        ["unchanged since the last extraction: the bag was not read again"]
     return res
 
 

@@ -96,7 +96,8 @@ class Bag:
         self._reader = None
         self._scan_files: list[Path] = []      # walked record by record when there is no usable index
         name = self.path.name.lower()
-        kind = KIND_ROS1 if name.endswith((".bag", ".bag.active")) else KIND_ROS2
+        # a ROS 2 bag is a folder, whatever its name (rosbag2 names them after the recording, x.bag too)
+        kind = KIND_ROS1 if name.endswith((".bag", ".bag.active")) and not self.path.is_dir() else KIND_ROS2
         self.info = BagInfo(self.path, kind, "", size_bytes=_size(self.path))
         from rosbags.typesys import Stores, get_typestore
         self.typestore = get_typestore(Stores.ROS1_NOETIC if kind == KIND_ROS1 else Stores.LATEST)

@@ -6,6 +6,7 @@ Pure functions over topic lists; :func:`summary_rows` is what ``phenocli topics`
 from __future__ import annotations
 
 import re
+from collections.abc import Callable
 
 from ..errors import PhenoError
 from .reader import BagInfo, Topic
@@ -107,29 +108,39 @@ _NOT_A_PICTURE = {"depth", "aligned_depth_to_color", "infra", "infra1", "infra2"
 _COLOUR_WORDS = {"color", "colour", "rgb", "image_color", "image_rect_color"}
 
 
-def choose_camera(info: BagInfo, topic: str | None = None) -> str:
-    """The image topic of one camera: the one asked for, else the left camera of a stereo pair,
-    else the only colour camera.
+def choose_camera(info: BagInfo, topic: str | None = None,
+                  colour: Callable[[str], bool | None] | None = None) -> str:
+    """The image topic of one colour camera: the one asked for, else a stereo pair's left camera,
+    else the one colour camera.
 
     Depth and infrared streams (``/camera/depth/image_rect_raw``, ``/camera/infra1/...``) are left
-    out; a topic named for colour (``color``, ``rgb``, ``image_color``) beats one that is not, and
-    rectified beats raw as for stereo. PhenoError naming the bag when the topic asked for is not an
-    image topic, when there is no image topic, or when several cameras are equally likely (name
-    one with ``--topic``).
+    out, and with ``colour`` (topic -> whether its first image is in colour, None when that cannot
+    be told) so are the topics whose images are grey: a grey navigation stereo pair does not hide a
+    colour camera beside it. A topic named for colour (``color``, ``rgb``, ``image_color``) beats
+    one that is not, and rectified beats raw as for stereo; the raw and compressed copies of one
+    camera are one camera, and the raw one is taken. PhenoError naming the bag when the topic asked
+    for is not an image topic, when there is no (colour) camera, or when several are equally likely
+    (name one with ``--topic``).
     """
     if topic:
         _require(info, topic, "--topic")
         return topic
-    try:
-        return choose_stereo(info)[0]
-    except PhenoError:
-        pass
     images = {n: t for n, t in info.topics.items() if t.msgtype in (IMAGE, COMPRESSED) and t.count != 0}
-    pictures = {n: t for n, t in images.items()
-                if not _NOT_A_PICTURE & {p.lower() for p in re.split(r"[/]", n) if p}}
+    pictures = {n: t for n, t in images.items() if not _NOT_A_PICTURE & {p.lower() for p in n.split("/") if p}}
+    grey = sorted(n for n in pictures if colour is not None and colour(n) is False)
+    pictures = {n: t for n, t in pictures.items() if n not in grey}
+    if not pictures and grey:
+        raise PhenoError(info.path, f"no colour camera: its camera images are grey ({', '.join(grey)}), "
+                                    "and colour is needed")
     if not pictures:
         listed = ", ".join(images) or "no image topics with messages"
         raise PhenoError(info.path, f"no camera image topic found (has {listed}); name one with --topic TOPIC")
+    try:
+        left = choose_stereo(info)[0]
+        if left in pictures:
+            return left
+    except PhenoError:
+        pass
 
     def key(name: str) -> tuple:
         parts = {p.lower() for p in name.split("/") if p}
@@ -137,7 +148,6 @@ def choose_camera(info: BagInfo, topic: str | None = None) -> str:
 
     ranked = sorted(pictures, key=lambda n: (key(n), n))
     best = [n for n in ranked if key(n) == key(ranked[0])]
-    # the raw and compressed transports of one camera are one camera: the raw Image wins on _rank
     if len(best) > 1:
         raise PhenoError(info.path, f"several camera image topics ({', '.join(best)}): name one with --topic TOPIC")
     return best[0]
@@ -162,14 +172,17 @@ def first_of(info: BagInfo, msgtype: str) -> str | None:
     return names[0] if names else None
 
 
-def summary_rows(info: BagInfo, stereo: tuple[str, str] | None) -> list[dict]:
-    """One dict per topic: topic, type, messages, rate_hz, use (what phenocli does with it)."""
+def summary_rows(info: BagInfo, stereo: tuple[str, str] | None, camera: str | None = None) -> list[dict]:
+    """One dict per topic: topic, type, messages, rate_hz, use (what phenocli does with it; ``camera``:
+    the topic phenocli stems takes, where there is no stereo pair)."""
     span_s = ((info.end_ns - info.start_ns) / 1e9) if info.start_ns is not None and info.end_ns else 0.0
     rows = []
     for name, t in info.topics.items():
         use = role(t.msgtype)
         if stereo and name in stereo:
             use = f"stereo {'left' if name == stereo[0] else 'right'}"
+        elif name == camera:
+            use = "camera (stems)"
         rows.append({"topic": name, "type": t.msgtype, "messages": t.count,
                      "rate_hz": (t.count / span_s) if t.count and span_s > 0 else None, "use": use or "-"})
     return rows

@@ -1,10 +1,11 @@
 """``phenocli stems`` on a ROS bag or a folder of bags.
 
 A bag's camera images are extracted into ``RUN/frames/images/`` (:func:`..bags.camera.extract_camera`)
-and :func:`.stage.run_stems` then runs on that folder with its outputs in ``RUN``. For one bag
-``RUN`` is ``OUT``; for a folder of bags it is ``OUT/BAG_NAME`` per bag, and a bag that cannot be
-read or run is a row of ``OUT/failures.csv`` (source, stage, problem) and is skipped, as for the
-pipeline commands (:mod:`..bags.batch`).
+and the stems stage then runs on that folder with its outputs in ``RUN`` (:func:`.stage.run_prepared`).
+For one bag ``RUN`` is ``OUT``; for a folder of bags it is ``OUT/BAG_NAME`` per bag, and a bag that
+cannot be read or run is a row of ``OUT/failures.csv`` (source, stage, problem) and is skipped, as
+for the pipeline commands (:mod:`..bags.batch`). Settings and models are checked and loaded once,
+before any bag is read.
 """
 
 from __future__ import annotations
@@ -13,24 +14,28 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from ..bags.batch import bag_inputs, run_names, write_batch_failures
+from ..atomic import check_out_folder
+from ..bags.batch import bag_inputs, check_batch_out, extraction_losses, run_names, write_batch_failures
 from ..bags.camera import extract_camera
 from ..bags.extract import ExtractOptions
 from ..errors import PhenoError
-from .stage import StemsResult, _check_ours, find_images, run_stems
+from .stage import StemsResult, StemsSetup, claim_out, find_images, run_prepared
 
 
-def stems_bags(input: Path) -> list[Path] | None:
-    """The bags ``input`` stands for (a bag, or a folder of bags that holds no images of its own),
-    or None for a folder of images."""
+def stems_bags(input: Path, log: Callable[[str], None] = lambda s: None) -> list[Path] | None:
+    """The bags ``input`` stands for, as for the pipeline commands (:func:`..bags.batch.bag_inputs`:
+    a bag, or a folder of bags without a ``left/``), or None for a folder of images. Images beside
+    the bags are not run, and a note says so."""
     bags = bag_inputs(input)
-    if bags is None or bags == [Path(input)]:
-        return bags
-    try:
-        find_images(input)          # a folder of images with a bag beside them is a folder of images
-    except PhenoError:
-        return bags
-    return None
+    if bags is not None and bags != [Path(input)]:
+        try:
+            n = len(find_images(input))
+        except PhenoError:
+            n = 0
+        if n:
+            log(f"  note: {input} holds bags, each run on its own; its {n} image(s) are not run "
+                f"(give their folder to phenocli stems on its own)")
+    return bags
 
 
 @dataclass
@@ -54,13 +59,20 @@ class BagsStemsResult:
 
 
 def run_stems_on_bags(bags: list[Path], input: Path, out: Path, opts: ExtractOptions, topic: str | None,
-                      log: Callable[[str], None], **stems_args) -> BagsStemsResult:
+                      setup: StemsSetup, log: Callable[[str], None],
+                      done: Callable[[BagStems], None] = lambda r: None) -> BagsStemsResult:
     """Extract each bag's camera images and run stems on them; see the module docstring.
 
     For one bag (``input`` is the bag) its problems are PhenoErrors; in a folder of bags each is
-    recorded and the next bag goes on. ``stems_args`` are :func:`.stage.run_stems`'s keywords.
+    recorded and the next bag goes on. ``done`` is called with each bag's run as it finishes.
     """
+    if errs := opts.check():
+        raise PhenoError(None, "; ".join(errs))
     single = len(bags) == 1 and Path(bags[0]) == Path(input)
+    if single:
+        check_out_folder(out)
+    else:
+        check_batch_out(out)
     res = BagsStemsResult(single=single)
     batch_rows: list[tuple[str, str, str]] = []
     for bag, name in zip(bags, run_names(bags)):
@@ -69,13 +81,11 @@ def run_stems_on_bags(bags: list[Path], input: Path, out: Path, opts: ExtractOpt
         res.runs.append(run)
         stage = "extract"
         try:
-            _check_ours(run_out)            # before the bag is extracted into it
+            claim_out(run_out)            # before the bag's images are written into it
             ext = extract_camera(bag, run_out / "frames", opts, topic, log=log)
             for note in ext.notes:
                 log(f"  note: {note}")
-            lost = ([ext.damage] if ext.damage else []) + \
-                ([f"{len(ext.failures)} image(s) not extracted (see {run_out / 'frames' / 'failures.csv'})"]
-                 if ext.failures else [])
+            lost = extraction_losses(ext, run_out / "frames" / "failures.csv", "image(s)")
             if ext.frames == 0:
                 why = f": {ext.failures[0][1]}" if ext.failures else ""
                 raise PhenoError(bag, f"no colour images extracted from {ext.left_topic}{why}"
@@ -85,16 +95,18 @@ def run_stems_on_bags(bags: list[Path], input: Path, out: Path, opts: ExtractOpt
                 log(f"phenocli: {run.warning}")
                 batch_rows.append((str(bag), "extract", run.warning))
             source = {"bag": str(Path(bag).resolve()), "topic": ext.left_topic,
-                      "extract_json": str((run_out / "frames" / "extract.json").resolve())}
-            extra = [(f, p) for f, p in ext.failures] + ([("", ext.damage)] if ext.damage else [])
+                      "extract_json": str((run_out / "frames" / "extract.json").resolve()),
+                      "damage": ext.damage, "not_decoded": len(ext.failures)}
+            lost_rows = list(ext.failures) + ([("", ext.damage)] if ext.damage else [])
             stage = "stems"
-            run.result = run_stems(run_out / "frames", run_out, source=source, source_failures=extra, **stems_args)
+            run.result = run_prepared(setup, run_out / "frames", run_out, source=source, source_failures=lost_rows)
         except PhenoError as exc:
             if single:
                 raise
             run.problem = str(exc)
             batch_rows.append((str(bag), stage, str(exc)))
             log(f"phenocli: {exc} (skipped)")
+        done(run)
     if not single:
         res.failures_csv = write_batch_failures(Path(out), batch_rows)
     return res

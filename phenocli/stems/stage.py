@@ -60,7 +60,10 @@ def find_images(folder: Path) -> list[Path]:
         raise PhenoError(folder, "is a ROS bag: run_stems reads folders of images, and `phenocli stems BAG` "
                                  "extracts a bag's images first (phenocli.stems.from_bags)")
     if not folder.is_dir():
-        raise PhenoError(folder, "input folder does not exist" if not folder.exists() else "input is not a folder")
+        if not folder.exists():
+            bagname = folder.name.lower().endswith((".bag", ".bag.active", ".mcap", ".db3"))
+            raise PhenoError(folder, "bag does not exist" if bagname else "input folder does not exist")
+        raise PhenoError(folder, "input is not a folder")
     for sub in (folder, folder / "images", folder / "left"):
         if sub.is_dir():
             found = sorted(p for p in sub.iterdir() if p.is_file() and p.suffix.lower() in IMAGE_EXTS
@@ -186,11 +189,11 @@ def _png(mask: np.ndarray) -> bytes:
 
 
 def _check_ours(out: Path) -> None:
-    """PhenoError unless what a run rewrites or clears in ``out`` (masks/, overlays/, the reports)
-    is absent or was written by phenocli stems, whose state file marks the folder as its own: a
-    labelled dataset's masks/ (as ``phenocli stems-synth`` writes) or another tool's run.json are
-    never overwritten or removed."""
-    refuse_unowned(out, STATE, ("run.json", "stems.csv", "metrics.csv", "failures.csv"), ("masks", "overlays"),
+    """PhenoError unless what a run rewrites or clears in ``out`` (masks/, overlays/, the reports,
+    frames/ where a bag's images go) is absent or was written by phenocli stems, whose state file
+    marks the folder as its own: a labelled dataset's masks/ (as ``phenocli stems-synth`` writes),
+    another run's frames/ or another tool's run.json are never overwritten or removed."""
+    refuse_unowned(out, STATE, ("run.json", "stems.csv", "metrics.csv", "failures.csv"), ("masks", "overlays", "frames"),
                    "not written by phenocli stems (--out has no .phenocli/stems_state.json), and a run would "
                    "replace it: give another --out",
                    "holds files phenocli stems did not write (--out has no .phenocli/stems_state.json), which a "
@@ -295,12 +298,67 @@ def _read_state(path: Path) -> dict:
     return {"key": state.get("key"), "files": ok}
 
 
-def run_stems(input: Path, out: Path, methods: list[str], *, truth: Path | None = None, overlays: bool = False,
-              maskrcnn: Path | None = None, cascade: Path | None = None, score_threshold: float = 0.5,
-              dem_params=None, force: bool = False, progress: bool = False,
-              command: list[str] | None = None, source: dict | None = None,
-              source_failures: list[tuple[str, str]] | None = None) -> StemsResult:
+@dataclass
+class StemsSetup:
+    """What every folder of a run shares: the methods, their models (loaded once) and settings."""
+
+    methods: list[str]
+    models: object
+    paths: dict[str, Path]
+    weights_sha: dict[str, str]
+    keys: dict[str, str]
+    dem_params: object
+    score_threshold: float
+    truth: Path | None = None
+    truths: dict[str, Path] = field(default_factory=dict)
+    overlays: bool = False
+    force: bool = False
+    progress: bool = False
+    command: list[str] | None = None
+
+
+def prepare_stems(methods: list[str], *, truth: Path | None = None, overlays: bool = False,
+                  maskrcnn: Path | None = None, cascade: Path | None = None, score_threshold: float = 0.5,
+                  dem_params=None, force: bool = False, progress: bool = False,
+                  command: list[str] | None = None) -> StemsSetup:
+    """Check the settings and load the models of a stems run; PhenoError (one line) on a bad one,
+    before any image or bag is read."""
+    from .dem import DemParams
+    if truth is not None and not Path(truth).is_dir():
+        raise PhenoError(truth, "is a file, not a folder of truth masks" if Path(truth).is_file()
+                         else "truth folder does not exist")
+    if not 0 <= score_threshold <= 1:
+        raise PhenoError(None, f"--min-score must be between 0 and 1, got {score_threshold:g}")
+    truths = truth_index(Path(truth)) if truth is not None else {}
+    need = needed_models(methods)
+    paths = {k: _weights(maskrcnn if k == "maskrcnn" else cascade, k) for k in need}
+    models = StemModels(score_threshold=score_threshold)
+    weights_sha = {}
+    for k, p in paths.items():
+        net, weights_sha[k] = _load(p, score_threshold, k, given=(maskrcnn if k == "maskrcnn" else cascade) is not None)
+        setattr(models, k, net)
+    dem_params = dem_params or DemParams()
+    return StemsSetup(methods, models, paths, weights_sha, _method_keys(methods, weights_sha, dem_params, score_threshold),
+                      dem_params, score_threshold, truth, truths, overlays, force, progress, command)
+
+
+def claim_out(out: Path) -> None:
+    """Mark ``out`` as a stems run's (an empty state) before anything else is written into it, as
+    the images of a bag are; PhenoError when it holds what phenocli stems did not write."""
+    _check_ours(out)
+    if not (out / STATE).is_file():
+        atomic_write_json({"key": None, "files": {}}, out / STATE)
+
+
+def run_stems(input: Path, out: Path, methods: list[str], **settings) -> StemsResult:
     """Recognise stems in every image of ``input``; see the module docstring for what is written.
+    ``settings`` are :func:`prepare_stems`'s."""
+    return run_prepared(prepare_stems(methods, **settings), input, out)
+
+
+def run_prepared(setup: StemsSetup, input: Path, out: Path, source: dict | None = None,
+                 source_failures: list[tuple[str, str]] | None = None) -> StemsResult:
+    """:func:`run_stems` with the settings checked and the models loaded (:func:`prepare_stems`).
 
     ``source`` (recorded in run.json) names where the images came from, e.g. the bag they were
     extracted from; ``source_failures`` (frame, problem) are what was lost before this run (images
@@ -308,13 +366,10 @@ def run_stems(input: Path, out: Path, methods: list[str], *, truth: Path | None 
     """
     from tqdm import tqdm
 
-    from .dem import DemParams
     images = find_images(input)
-    if truth is not None and not Path(truth).is_dir():
-        raise PhenoError(truth, "is a file, not a folder of truth masks" if Path(truth).is_file()
-                         else "truth folder does not exist")
-    if not 0 <= score_threshold <= 1:
-        raise PhenoError(None, f"--min-score must be between 0 and 1, got {score_threshold:g}")
+    methods, truth, truths, overlays = setup.methods, setup.truth, setup.truths, setup.overlays
+    models, dem_params, keys, weights_sha, paths = setup.models, setup.dem_params, setup.keys, setup.weights_sha, setup.paths
+    score_threshold, force, progress, command = setup.score_threshold, setup.force, setup.progress, setup.command
     out = Path(out)
     check_out_folder(out)
     # OUT/masks/ is rewritten and cleared of other runs' folders: never over the user's own data
@@ -326,19 +381,9 @@ def run_stems(input: Path, out: Path, methods: list[str], *, truth: Path | None 
         if written == f or written in f.parents:
             raise PhenoError(out, f"--out's masks/ would overlap {what} ({folder}): give another --out")
     _check_ours(out)
-    truths = truth_index(Path(truth)) if truth is not None else {}
     if truth is not None and any(p.stem == "ALL" for p in images):
         raise PhenoError(next(p for p in images if p.stem == "ALL"), "an image named ALL would be taken for "
                          "metrics.csv's row pooled over all images: rename it")
-    need = needed_models(methods)
-    paths = {k: _weights(maskrcnn if k == "maskrcnn" else cascade, k) for k in need}
-    models = StemModels(score_threshold=score_threshold)
-    weights_sha = {}
-    for k, p in paths.items():
-        net, weights_sha[k] = _load(p, score_threshold, k, given=(maskrcnn if k == "maskrcnn" else cascade) is not None)
-        setattr(models, k, net)
-    dem_params = dem_params or DemParams()
-    keys = _method_keys(methods, weights_sha, dem_params, score_threshold)
     key = json.dumps({"methods": methods, "keys": keys}, sort_keys=True)
     state_path = out / STATE
     state = _read_state(state_path) if state_path.is_file() and not force else {}
