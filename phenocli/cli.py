@@ -330,23 +330,35 @@ def extract(bag: Path = typer.Argument(..., help="A ROS bag: .bag, .bag.active, 
             position: str = typer.Option("auto", "--position", help="Position along the row from: auto, navsat, "
                                          "odometry, tf or none."),
             base_frame: Optional[str] = typer.Option(None, "--base-frame", help="tf: the robot's frame (default: base_link)."),
+            camera: bool = typer.Option(False, "--camera", help="One camera's colour images into OUT/images/ "
+                                        "instead (what phenocli stems reads, e.g. to label for training)."),
+            topic: Optional[str] = typer.Option(None, "--topic", help="With --camera: its image topic (default: "
+                                                "as phenocli stems chooses)."),
             quiet: bool = QuietOpt):
-    """Write a bag's stereo pairs, calibration and positions as a frame folder any stage reads."""
+    """Write a bag's stereo pairs, calibration and positions as a frame folder any stage reads (--camera: one
+    camera's colour images, the folder phenocli stems reads)."""
+    from .bags.camera import extract_camera
     from .bags.extract import extract as run_extract
     try:
+        if not camera and topic is not None:
+            raise PhenoError(None, "--topic is for --camera; a stereo pair's topics are --left and --right")
+        if camera and (left or right or calib or min_travel_m):
+            raise PhenoError(None, "--left, --right, --calib and --min-travel-m are for stereo pairs, not --camera")
         opts = _bag_options(calib, left, right, start, end, every, min_travel_m, quiet, tolerance_s=tolerance,
                             position=position, base_frame=base_frame)
-        res = run_extract(bag, out, opts, log=typer.echo)
+        res = extract_camera(bag, out, opts, topic, log=typer.echo) if camera else \
+            run_extract(bag, out, opts, log=typer.echo)
     except PhenoError as exc:
         _fatal(exc)
+    what = "image(s)" if camera else "frame(s)"
     for note in res.notes:
         typer.echo(f"  note: {note}")
     if res.failures:
-        typer.echo(f"  {len(res.failures)} frame(s) could not be decoded: see {out / 'failures.csv'}", err=True)
+        typer.echo(f"  {len(res.failures)} {what} could not be decoded: see {out / 'failures.csv'}", err=True)
     if res.damage:
-        typer.echo(f"phenocli: {bag}: {res.damage}; the {res.frames} frame(s) before it were extracted", err=True)
+        typer.echo(f"phenocli: {bag}: {res.damage}; the {res.frames} {what} before it were extracted", err=True)
     if res.frames == 0:
-        typer.echo(f"phenocli: {bag}: no stereo pairs extracted", err=True)
+        typer.echo(f"phenocli: {bag}: no {'colour images' if camera else 'stereo pairs'} extracted", err=True)
         raise typer.Exit(EXIT_BAD_INPUT)
     if res.failures or res.damage:
         raise typer.Exit(EXIT_FAILED_FRAMES)

@@ -326,3 +326,15 @@ def test_topics_names_the_camera_stems_would_take(tmp_path):
     assert r.exit_code == 0, r.output
     row = next(line for line in r.output.splitlines() if line.strip().startswith(COLOUR))
     assert row.rstrip().endswith("camera (stems)") and f"phenocli stems would take the camera {COLOUR}" in r.output
+
+
+def test_extract_camera_gives_the_folder_stems_reads(tmp_path):
+    bag = realsense_bag(tmp_path / "rs.bag", n=2)
+    r = CliRunner().invoke(app, ["extract", str(bag), "--out", str(tmp_path / "imgs"), "--camera", "-q"])
+    assert r.exit_code == 0, r.output
+    names = [frame_name(T0 + i * STEP) for i in range(2)]
+    assert sorted(p.stem for p in (tmp_path / "imgs" / "images").iterdir()) == names
+    assert run(tmp_path / "imgs", "--out", tmp_path / "out", "--method", "dem").exit_code == 0
+    assert sorted(p.stem for p in (tmp_path / "out" / "masks").glob("*.png")) == names
+    r = CliRunner().invoke(app, ["extract", str(bag), "--out", str(tmp_path / "x"), "--topic", COLOUR])
+    assert r.exit_code == 2 and "--topic is for --camera" in r.output
