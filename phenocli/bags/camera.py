@@ -24,8 +24,8 @@ from ..errors import PhenoError
 from ..reports import atomic_write_csv, atomic_write_json
 from . import images as img_codec
 from . import topics as tp
-from .extract import (ExtractOptions, ExtractResult, _check_owner, _fingerprint, _image_bytes, _options, _provenance,
-                      _stamp_ns, _what_it_selects, check_start, choose_topics, replayed, unique_name,
+from .extract import (ExtractOptions, ExtractResult, _fingerprint, _image_bytes, _options, _provenance,
+                      _stamp_ns, _what_it_selects, begin, check_start, choose_topics, replayed, unique_name,
                       write_if_changed)
 from .reader import Bag
 
@@ -74,13 +74,8 @@ def extract_camera(bag_path: Path | str, out: Path | str, opts: ExtractOptions |
     that cannot be decoded or is grey is a row of failures.csv; damage part-way through ends the
     extraction there, with what came before it kept (:attr:`ExtractResult.damage`).
     """
-    opts = opts or ExtractOptions()
-    if errs := opts.check():
-        raise PhenoError(None, "; ".join(errs))
-    out = Path(out)
-    log = log or (lambda s: None)
     t_start = time.time()
-    _check_owner(out, Path(bag_path))
+    opts, out, log = begin(bag_path, out, opts, log)
     again = _unchanged(out, Path(bag_path), opts, topic)
     if again is not None:
         log(f"extract: {again.frames} image(s) of {again.left_topic} in {out / IMAGES}")   # the notes say why

@@ -116,6 +116,16 @@ def _stamp_ns(msg) -> int:
     return int(s.sec) * 1_000_000_000 + int(getattr(s, "nanosec", getattr(s, "nsec", 0)))
 
 
+def begin(bag_path, out, opts: ExtractOptions | None, log: Callable[[str], None] | None):
+    """(options, OUT as a Path, log) for an extraction, after the checks every one starts with:
+    PhenoError for bad options or an OUT holding another bag's frames."""
+    opts = opts or ExtractOptions()
+    if errs := opts.check():
+        raise PhenoError(None, "; ".join(errs))
+    _check_owner(Path(out), Path(bag_path))
+    return opts, Path(out), log or (lambda s: None)
+
+
 def unique_name(stamp_ns: int, log_ns: int, used: set[str], notes: list[str]) -> str:
     """A frame's name: its header stamp (:func:`frame_name`), or where an earlier image of this run
     had that stamp (an unset or frozen camera clock) the stamp and the record time,
@@ -444,13 +454,8 @@ def extract(bag_path: Path | str, out: Path | str, opts: ExtractOptions | None =
     with everything before it kept (:attr:`ExtractResult.damage`). OUT ends up holding exactly the
     frames this run selects.
     """
-    opts = opts or ExtractOptions()
-    if errs := opts.check():
-        raise PhenoError(None, "; ".join(errs))
-    out = Path(out)
-    log = log or (lambda s: None)
     t_start = time.time()
-    _check_owner(out, Path(bag_path))
+    opts, out, log = begin(bag_path, out, opts, log)
     again = _unchanged(out, Path(bag_path), opts)
     if again is not None:
         log(f"extract: {again.frames} frame(s) in {out}")     # its notes say why the bag was not read
