@@ -73,7 +73,8 @@ def _bag_options(calib, left, right, start, end, every, min_travel_m, quiet, **m
 def _run(pipeline_ref: str, input: Path, out: Path, calib, detections, sets, force, dry_run, overlays, quiet,
          extra: list[tuple[str, str, object]] | None = None, bag_opts=None, label: str | None = None) -> None:
     """Run a pipeline on a frame folder, or on each bag an input stands for (extracted first)."""
-    from .bags.batch import bag_inputs, dry_run_lines, prepare_bags, write_batch_failures
+    from .atomic import check_out_folder
+    from .bags.batch import bag_inputs, check_batch_out, dry_run_lines, prepare_bags, write_batch_failures
     from .pipeline import load_pipeline, parse_override
     try:
         from_set = [parse_override(s) for s in (sets or [])]
@@ -91,6 +92,10 @@ def _run(pipeline_ref: str, input: Path, out: Path, calib, detections, sets, for
             bag_opts = _bag_options(calib, None, None, None, None, 1, 0.0, quiet)
         single = len(bags) == 1 and bags[0] == input
         if dry_run:
+            if single:
+                check_out_folder(out, probe=False)
+            else:
+                check_batch_out(out, probe=False)
             typer.echo("\n".join(dry_run_lines(bags, out, bag_opts, single)))
             return
         runs = prepare_bags(bags, out, bag_opts, single, lambda t: typer.echo(t, err=True),
@@ -292,7 +297,7 @@ def topics(bag: Path = typer.Argument(..., help="A ROS bag: .bag, .bag.active, .
             except PhenoError:
                 stereo = None
             try:         # what phenocli stems would take (the first image of each candidate is looked at)
-                camera = choose_camera(info, None, lambda t: first_image_is_colour(b, t)) if stereo is None else None
+                camera = choose_camera(info, None, lambda t: first_image_is_colour(b, t))
             except PhenoError:
                 camera = None
     except PhenoError as exc:
@@ -315,8 +320,9 @@ def topics(bag: Path = typer.Argument(..., help="A ROS bag: .bag, .bag.active, .
             typer.echo(f"  {r['topic']:<{wt}}  {r['type']:<{wy}}  {n:>8}  {hz:>8}  {r['use']}")
         typer.echo(f"  mean_hz: messages over the bag's {span:.1f} s")
     if stereo is None:
-        typer.echo("  no stereo pair found from the topic names: name one with --left/--right"
-                   + (f"; phenocli stems would take the camera {camera}" if camera else ""))
+        typer.echo("  no stereo pair found from the topic names: name one with --left/--right")
+    if camera:
+        typer.echo(f"  phenocli stems would take the camera {camera}")
 
 
 @app.command()
@@ -342,8 +348,9 @@ def extract(bag: Path = typer.Argument(..., help="A ROS bag: .bag, .bag.active, 
     try:
         if not camera and topic is not None:
             raise PhenoError(None, "--topic is for --camera; a stereo pair's topics are --left and --right")
-        if camera and (left or right or calib or min_travel_m):
-            raise PhenoError(None, "--left, --right, --calib and --min-travel-m are for stereo pairs, not --camera")
+        if camera and (left or right or calib or min_travel_m or tolerance != 0.01 or position != "auto" or base_frame):
+            raise PhenoError(None, "--left, --right, --calib, --min-travel-m, --tolerance, --position and --base-frame "
+                                   "are for stereo pairs, not --camera")
         opts = _bag_options(calib, left, right, start, end, every, min_travel_m, quiet, tolerance_s=tolerance,
                             position=position, base_frame=base_frame)
         res = extract_camera(bag, out, opts, topic, log=typer.echo) if camera else \

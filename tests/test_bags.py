@@ -338,11 +338,10 @@ def test_count_on_a_bag_gives_the_csvs_of_the_folder(tmp_path):
         pd.testing.assert_frame_equal(a, b, check_dtype=False)
 
 
-def test_tf_positions_and_disparity_images_from_a_ros2_bag(tmp_path):
-    """/tf (odom -> base_link) gives the positions, a DisparityImage the disparity/ files."""
+def _tf_disparity_bag(path: Path, fr: list[StereoFrame], base: float = 10.0) -> Path:
+    """An mcap bag of ``fr`` with /tf positions (0.3 m a frame) and DisparityImages of ``base + i`` px."""
     from phenocli.bags import writer as wr
-    fr = frames(3)
-    out = wr._Out(tmp_path / "r2", "mcap")
+    out = wr._Out(path, "mcap")
     T = out.ts.types
     try:
         for i, f in enumerate(fr):
@@ -355,7 +354,7 @@ def test_tf_positions_and_disparity_images_from_a_ros2_bag(tmp_path):
             for side, img in (("left", f.left), ("right", f.right)):
                 out.write(f"/stereo/{side}/image_rect_color", wr.image_message(out, img, "bgr8", f.stamp_ns, side),
                           f.stamp_ns)
-            d = np.full((H, W), 10.0 + i, np.float32)
+            d = np.full((H, W), base + i, np.float32)
             d[0, 0] = np.nan
             dimg = wr.image_message(out, np.zeros((H, W, 3), np.uint8), "bgr8", f.stamp_ns, "left")
             dimg.encoding, dimg.step, dimg.data = "32FC1", W * 4, d.view(np.uint8).ravel().copy()
@@ -366,6 +365,13 @@ def test_tf_positions_and_disparity_images_from_a_ros2_bag(tmp_path):
             out.write("/stereo/disparity", msg, f.stamp_ns)
     finally:
         out.close()
+    return path
+
+
+def test_tf_positions_and_disparity_images_from_a_ros2_bag(tmp_path):
+    """/tf (odom -> base_link) gives the positions, a DisparityImage the disparity/ files."""
+    fr = frames(3)
+    _tf_disparity_bag(tmp_path / "r2", fr)
     res = extract(tmp_path / "r2", tmp_path / "out", ExtractOptions(calib=None))
     assert res.position_source == "tf" and res.disparities == 3
     table = pd.read_csv(tmp_path / "out" / "frames.csv")
@@ -878,3 +884,68 @@ def test_a_ros2_bag_folder_named_like_a_ros1_bag_opens(tmp_path):
 def test_negative_start_and_end_are_refused():
     assert any("--start must be >= 0" in e for e in ExtractOptions(start_s=-1.0).check())
     assert any("--end must be > 0" in e for e in ExtractOptions(end_s=0.0).check())
+
+
+def test_a_bag_written_again_replaces_its_disparity_with_its_images(tmp_path):
+    fr = frames(3, seed=1)
+    _tf_disparity_bag(tmp_path / "r2", fr, base=10.0)
+    out = tmp_path / "out"
+    extract(tmp_path / "r2", out, ExtractOptions(calib=None))
+    shutil.rmtree(tmp_path / "r2")
+    _tf_disparity_bag(tmp_path / "r2", frames(3, seed=2), base=20.0)     # same stamps, new pixels and disparity
+    res = extract(tmp_path / "r2", out, ExtractOptions(calib=None))
+    assert (res.written, res.disparities) == (3, 3)
+    for i, f in enumerate(fr):
+        d = np.load(out / "disparity" / f"{frame_name(f.stamp_ns)}.npy")
+        assert np.all(d.ravel()[1:] == 20.0 + i)
+
+
+def test_a_rerun_decodes_only_the_messages_that_changed(tmp_path, monkeypatch):
+    from phenocli.bags import extract as ex
+    fr = frames(4, seed=1)
+    bag = tmp_path / "d.bag"
+    write_stereo_bag(bag, fr, cameras=cameras())
+    out = tmp_path / "out"
+    extract(bag, out, ExtractOptions())
+    changed = fr[:2] + [StereoFrame(fr[2].stamp_ns, fr[2].right, fr[2].left)] + fr[3:]   # one pair differs
+    write_stereo_bag(tmp_path / "again.bag", changed, cameras=cameras()).replace(bag)
+    encoded = []
+    real = ex._image_bytes
+    monkeypatch.setattr(ex, "_image_bytes", lambda *a, **k: encoded.append(1) or real(*a, **k))
+    res = extract(bag, out, ExtractOptions())
+    assert (res.written, res.existing, len(encoded)) == (1, 3, 2)        # the changed pair's two images only
+    name = frame_name(fr[2].stamp_ns)
+    assert np.array_equal(read_png(out / "left" / f"{name}.png"), fr[2].right)
+
+
+def test_stereo_and_camera_extractions_do_not_share_an_out(tmp_path):
+    bag = write_stereo_bag(tmp_path / "d.bag", frames(2), cameras=cameras())
+    out = tmp_path / "out"
+    extract(bag, out, ExtractOptions())
+    r = CliRunner().invoke(app, ["extract", str(bag), "--out", str(out), "--camera", "-q"])
+    assert r.exit_code == 2 and "holds a stereo extraction" in r.output and r.output.count("\n") == 1, r.output
+    r = CliRunner().invoke(app, ["extract", str(bag), "--out", str(tmp_path / "cam"), "--camera", "-q"])
+    assert r.exit_code == 0, r.output
+    r = CliRunner().invoke(app, ["extract", str(bag), "--out", str(tmp_path / "cam"), "-q"])
+    assert r.exit_code == 2 and "holds a camera (--camera) extraction" in r.output, r.output
+
+
+def test_a_leftover_temporary_file_does_not_stop_reuse(tmp_path):
+    bag = write_stereo_bag(tmp_path / "d.bag", frames(2), cameras=cameras())
+    out = tmp_path / "out"
+    extract(bag, out, ExtractOptions())
+    (out / "left" / ".x.png.abc.tmp").write_bytes(b"half")        # a killed run's
+    assert any("not read again" in n for n in extract(bag, out, ExtractOptions()).notes)
+
+
+def test_dry_run_on_a_folder_of_bags_checks_the_out(tmp_path):
+    drives = tmp_path / "drives"
+    drives.mkdir()
+    write_stereo_bag(drives / "a.bag", frames(1), cameras=cameras())
+    (tmp_path / "o").mkdir()
+    (tmp_path / "o" / "failures.csv").write_text("frame,problem\nx,y\n")
+    r = CliRunner().invoke(app, ["count", str(drives), "--out", str(tmp_path / "o"), "--dry-run"])
+    assert r.exit_code == 2 and "is not the failures.csv of a folder of bags" in r.output, r.output
+    (tmp_path / "f").write_text("a file")
+    r = CliRunner().invoke(app, ["count", str(drives), "--out", str(tmp_path / "f"), "--dry-run"])
+    assert r.exit_code == 2 and "--out exists and is not a folder" in r.output, r.output

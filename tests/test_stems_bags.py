@@ -108,7 +108,7 @@ def test_the_camera_is_chosen_from_the_topics(tmp_path):
     with Bag(both) as b:
         assert choose_camera(b.info) == "/cam/image_raw"                      # raw and compressed of one camera
     with Bag(two) as b:
-        with pytest.raises(PhenoError, match="several camera image topics"):
+        with pytest.raises(PhenoError, match="several cameras"):
             choose_camera(b.info)
         assert choose_camera(b.info, "/cam2/image_raw") == "/cam2/image_raw"
         with pytest.raises(PhenoError, match="topic /cam3 .* is not in the bag"):
@@ -116,6 +116,20 @@ def test_the_camera_is_chosen_from_the_topics(tmp_path):
     with Bag(depth) as b:
         with pytest.raises(PhenoError, match="no camera image topic found"):
             choose_camera(b.info)
+    # two cameras of which one gives a compressed copy or a rectified topic are still two cameras
+    for topics in ({"/front/color/image_raw": "bgr8", "/top/color/image_raw/compressed": "jpeg"},
+                   {"/front/color/image_rect_color": "bgr8", "/top/color/image_raw": "bgr8"},
+                   {"/front/image_raw": "bgr8", "/top/rgb/image_raw": "bgr8"}):
+        many = write_camera_bag(tmp_path / f"many{len(list(tmp_path.iterdir()))}.bag",
+                                {t: (e, [(T0, img)]) for t, e in topics.items()})
+        with Bag(many) as b:
+            with pytest.raises(PhenoError, match="several cameras"):
+                choose_camera(b.info)
+    one = write_camera_bag(tmp_path / "one.bag", {"/top/color/image_raw": ("bgr8", [(T0, img)]),
+                                                   "/top/color/image_rect_color": ("bgr8", [(T0, img)]),
+                                                   "/top/color/image_raw/compressed": ("jpeg", [(T0, img)])})
+    with Bag(one) as b:
+        assert choose_camera(b.info) == "/top/color/image_rect_color"
     r = run(two, "--out", tmp_path / "o", "--method", "dem")
     assert r.exit_code == 2 and "--topic" in r.output and r.output.count("\n") == 1, r.output
     r = run(two, "--out", tmp_path / "o", "--method", "dem", "--topic", "/cam2/image_raw")
@@ -247,6 +261,8 @@ def test_a_grey_stereo_pair_does_not_hide_the_colour_camera(tmp_path):
     r = run(bag, "--out", tmp_path / "o", "--method", "dem")
     assert r.exit_code == 0, r.output
     assert json.loads((tmp_path / "o" / "run.json").read_text())["source"]["topic"] == COLOUR
+    r = CliRunner().invoke(app, ["topics", str(bag)])
+    assert r.exit_code == 0 and f"phenocli stems would take the camera {COLOUR}" in r.output, r.output
 
 
 def test_repeated_stamps_give_each_image_its_own_file_whatever_the_window(tmp_path):

@@ -69,11 +69,12 @@ def extraction_losses(res: ExtractResult, failures_csv: Path, what: str = "frame
 BATCH_FAILURES = ["source", "stage", "problem"]
 
 
-def check_batch_out(out: Path) -> None:
+def check_batch_out(out: Path, probe: bool = True) -> None:
     """PhenoError naming ``out`` when it cannot be a folder of bags' runs: a file, or a folder whose
-    failures.csv a batch did not write (a batch replaces it, or removes it when nothing fails)."""
+    failures.csv a batch did not write (a batch replaces it, or removes it when nothing fails).
+    ``probe``: also make sure the folder can be written (not for a dry run, which writes nothing)."""
     from ..atomic import check_out_folder
-    check_out_folder(out)
+    check_out_folder(out, probe=probe)
     f = Path(out) / "failures.csv"
     if f.is_file():
         try:

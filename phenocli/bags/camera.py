@@ -25,8 +25,8 @@ from ..reports import atomic_write_csv, atomic_write_json
 from . import images as img_codec
 from . import topics as tp
 from .extract import (ExtractOptions, ExtractResult, _fingerprint, _image_bytes, _options, _provenance,
-                      _stamp_ns, _what_it_selects, begin, check_start, choose_topics, replayed, unique_name,
-                      write_if_changed)
+                      _stamp_ns, _what_it_selects, begin, check_start, choose_topics, has_file, payload_digest,
+                      replayed, unique_name, write_if_changed)
 from .reader import Bag
 
 IMAGES = "images"
@@ -40,7 +40,7 @@ def _unchanged(out: Path, bag_path: Path, opts: ExtractOptions, topic: str | Non
         if (prov.get("fingerprint") != _fingerprint(bag_path, opts) or prov.get("topic_asked", "-") != topic
                 or _what_it_selects(prov["options"]) != _what_it_selects(_options(opts))):
             return None
-        present = {f.stem for f in (out / IMAGES).iterdir() if f.is_file()}
+        present = {f.stem for f in (out / IMAGES).iterdir() if f.is_file() and not f.name.startswith(".")}
         names = pd.read_csv(out / "stamps.csv", dtype={"frame": str}, keep_default_na=False)["frame"]
         if len(present) != prov["result"]["frames"] or set(names) != present:
             return None
@@ -75,7 +75,7 @@ def extract_camera(bag_path: Path | str, out: Path | str, opts: ExtractOptions |
     extraction there, with what came before it kept (:attr:`ExtractResult.damage`).
     """
     t_start = time.time()
-    opts, out, log = begin(bag_path, out, opts, log)
+    opts, out, log, before = begin(bag_path, out, opts, log, mode="camera")
     again = _unchanged(out, Path(bag_path), opts, topic)
     if again is not None:
         log(f"extract: {again.frames} image(s) of {again.left_topic} in {out / IMAGES}")   # the notes say why
@@ -92,6 +92,7 @@ def extract_camera(bag_path: Path | str, out: Path | str, opts: ExtractOptions |
         (out / IMAGES).mkdir(parents=True, exist_ok=True)
         kept: list[tuple[str, int]] = []
         used: set[str] = set()
+        digests: dict[str, str] = {}
         bar = None
         if opts.progress:
             from tqdm import tqdm
@@ -112,15 +113,20 @@ def extract_camera(bag_path: Path | str, out: Path | str, opts: ExtractOptions |
             if (res.pairs - 1) % opts.every:
                 res.sampled_out += 1
                 continue
-            try:
-                data, ext = _image_bytes(msg, m.msgtype, opts.image_format, colour=True)
-            except img_codec.ImageDecodeError as exc:
-                res.failures.append((name, str(exc)))
-                continue
-            if write_if_changed(out / IMAGES, name, data, ext):
-                res.written += 1
+            dig, rel = payload_digest(m), f"{IMAGES}/{name}"
+            if before.get(rel) == dig and has_file(out / IMAGES, name):
+                res.existing += 1          # the message of the file there: nothing to decode
             else:
-                res.existing += 1
+                try:
+                    data, ext = _image_bytes(msg, m.msgtype, opts.image_format, colour=True)
+                except img_codec.ImageDecodeError as exc:
+                    res.failures.append((name, str(exc)))
+                    continue
+                if write_if_changed(out / IMAGES, name, data, ext):
+                    res.written += 1
+                else:
+                    res.existing += 1
+            digests[rel] = dig
             kept.append((name, stamp))
         if bar is not None:
             bar.close()
@@ -141,8 +147,8 @@ def extract_camera(bag_path: Path | str, out: Path | str, opts: ExtractOptions |
         atomic_write_csv(pd.DataFrame(res.failures, columns=["frame", "problem"]), out / "failures.csv")
     elif (out / "failures.csv").exists():
         os.remove(out / "failures.csv")
-    atomic_write_json(_provenance(res, opts, bag_path, info, time.time() - t_start) | {"topic_asked": topic},
-                      out / "extract.json")
+    atomic_write_json(_provenance(res, opts, bag_path, info, time.time() - t_start, "camera", digests)
+                      | {"topic_asked": topic}, out / "extract.json")
     log(f"extract: {res.frames} image(s) of {camera} in {out / IMAGES} ({res.written} new or changed, "
         f"{res.existing} already there) from {res.pairs} message(s)")
     return res

@@ -116,21 +116,50 @@ def _stamp_ns(msg) -> int:
     return int(s.sec) * 1_000_000_000 + int(getattr(s, "nanosec", getattr(s, "nsec", 0)))
 
 
-def begin(bag_path, out, opts: ExtractOptions | None, log: Callable[[str], None] | None):
-    """(options, OUT as a Path, log) for an extraction, after the checks every one starts with:
-    PhenoError for bad options or an OUT holding another bag's frames."""
+def begin(bag_path, out, opts: ExtractOptions | None, log: Callable[[str], None] | None, mode: str = "stereo"):
+    """(options, OUT as a Path, log, the payload digests of the last extraction into OUT) for an
+    extraction of ``mode`` (``stereo`` or ``camera``), after the checks every one starts with:
+    PhenoError for bad options or an OUT holding another bag's frames or the other mode's."""
     opts = opts or ExtractOptions()
     if errs := opts.check():
         raise PhenoError(None, "; ".join(errs))
-    _check_owner(Path(out), Path(bag_path))
-    return opts, Path(out), log or (lambda s: None)
+    out = Path(out)
+    _check_owner(out, Path(bag_path))
+    prov = _last_extraction(out)
+    had = prov.get("mode", "stereo") if prov else mode
+    if had != mode:
+        raise PhenoError(out, f"holds a {'camera (--camera)' if had == 'camera' else 'stereo'} extraction, and this "
+                              f"is a {'camera' if mode == 'camera' else 'stereo'} one: use another --out")
+    digests = prov.get("payload_sha1") if prov else None
+    return opts, out, log or (lambda s: None), digests if isinstance(digests, dict) else {}
+
+
+def _last_extraction(out: Path) -> dict:
+    import json
+    try:
+        prov = json.loads((out / "extract.json").read_text())
+    except (OSError, ValueError):
+        return {}
+    return prov if isinstance(prov, dict) else {}
+
+
+def payload_digest(m) -> str:
+    """sha1 of a message as stored: equal digests mean the same image, so a rerun on a bag that
+    changed elsewhere need not decode and re-encode it to know that its file is still right."""
+    import hashlib
+    return hashlib.sha1(m.raw).hexdigest()
+
+
+def has_file(folder: Path, name: str, exts=(".png", ".jpg", ".tif")) -> bool:
+    return any((folder / f"{name}{e}").is_file() for e in exts)
 
 
 def unique_name(stamp_ns: int, log_ns: int, used: set[str], notes: list[str]) -> str:
     """A frame's name: its header stamp (:func:`frame_name`), or where an earlier image of this run
-    had that stamp (an unset or frozen camera clock) the stamp and the record time,
-    ``STAMP_rRECORD``, which stay the same whatever window a rerun reads. Added to ``used``; the
-    first repeat adds a note."""
+    had that stamp (an unset or frozen camera clock) the stamp and the (left) image's record time,
+    ``STAMP_rRECORD``. The first image of a stamp in the window read keeps the plain name, so with
+    repeated stamps a name can stand for another image after the window changes (its file is then
+    rewritten, and stages redo it). Added to ``used``; the first repeat adds a note."""
     name = frame_name(stamp_ns)
     if name in used:
         base = name = f"{name}_r{frame_name(log_ns)}"
@@ -455,7 +484,7 @@ def extract(bag_path: Path | str, out: Path | str, opts: ExtractOptions | None =
     frames this run selects.
     """
     t_start = time.time()
-    opts, out, log = begin(bag_path, out, opts, log)
+    opts, out, log, before = begin(bag_path, out, opts, log)
     again = _unchanged(out, Path(bag_path), opts)
     if again is not None:
         log(f"extract: {again.frames} frame(s) in {out}")     # its notes say why the bag was not read
@@ -495,15 +524,19 @@ def extract(bag_path: Path | str, out: Path | str, opts: ExtractOptions | None =
             bar = tqdm(total=info.size_bytes, unit="B", unit_scale=True, desc=f"extract {Path(bag_path).name}",
                        dynamic_ncols=True)
 
-        def write_disparity(name: str, dmsg) -> None:
-            target = out / "disparity" / f"{name}.npy"
-            if not target.exists():
+        digests: dict[str, str] = {}                     # "left/NAME" -> payload digest of what is there now
+
+        def write_disparity(name: str, ditem) -> None:
+            dmsg, dig = ditem
+            rel = f"disparity/{name}"
+            if before.get(rel) != dig or not (out / f"{rel}.npy").is_file():
                 try:
                     d, _f, _t = img_codec.disparity_to_array(dmsg)
                 except img_codec.ImageDecodeError as exc:
                     res.failures.append((name, f"{disp_t}: {exc}"))
                     return
-                _write_npy(target, d)
+                write_if_changed(out / "disparity", name, _npy_bytes(d), ".npy")
+            digests[rel] = dig
             res.disparities += 1
 
         def nearest(table: dict, stamp: int):
@@ -522,11 +555,11 @@ def extract(bag_path: Path | str, out: Path | str, opts: ExtractOptions | None =
                 for st in [s for s, (lg, _) in table.items() if lg < now_ns - PAIR_WINDOW_NS]:
                     del table[st]
 
-        def handle_pair(stamp: int, lmsg, rmsg, log_ns: int) -> None:
+        def handle_pair(stamp: int, lmsg, rmsg, log_ns: int, left_log_ns: int) -> None:
             nonlocal pair_index, last_kept_pos
             pair_index += 1
             res.pairs += 1
-            name = unique_name(stamp, log_ns, used_names, res.notes)
+            name = unique_name(stamp, left_log_ns, used_names, res.notes)
             if (pair_index - 1) % opts.every:
                 res.sampled_out += 1
                 return
@@ -537,22 +570,28 @@ def extract(bag_path: Path | str, out: Path | str, opts: ExtractOptions | None =
                         res.sampled_out += 1
                         return
                     last_kept_pos = p
-            try:
-                lbytes, lext = _image_bytes(lmsg[1], lmsg[0], opts.image_format)
-            except img_codec.ImageDecodeError as exc:
-                res.failures.append((name, f"{left_t}: {exc}"))
-                return
-            try:
-                rbytes, rext = _image_bytes(rmsg[1], rmsg[0], opts.image_format)
-            except img_codec.ImageDecodeError as exc:
-                res.failures.append((name, f"{right_t}: {exc}"))
-                return
-            # right first: a frame counts as there once its left image exists
-            changed = write_if_changed(out / "right", name, rbytes, rext)
-            if write_if_changed(out / "left", name, lbytes, lext) or changed:
-                res.written += 1
-            else:
+            same = all(before.get(f"{side}/{name}") == item[2] and has_file(out / side, name)
+                       for side, item in (("left", lmsg), ("right", rmsg)))
+            if same:          # the messages of the files there: nothing to decode
                 res.existing += 1
+            else:
+                try:
+                    lbytes, lext = _image_bytes(lmsg[1], lmsg[0], opts.image_format)
+                except img_codec.ImageDecodeError as exc:
+                    res.failures.append((name, f"{left_t}: {exc}"))
+                    return
+                try:
+                    rbytes, rext = _image_bytes(rmsg[1], rmsg[0], opts.image_format)
+                except img_codec.ImageDecodeError as exc:
+                    res.failures.append((name, f"{right_t}: {exc}"))
+                    return
+                # right first: a frame counts as there once its left image exists
+                changed = write_if_changed(out / "right", name, rbytes, rext)
+                if write_if_changed(out / "left", name, lbytes, lext) or changed:
+                    res.written += 1
+                else:
+                    res.existing += 1
+            digests[f"left/{name}"], digests[f"right/{name}"] = lmsg[2], rmsg[2]
             kept.append((name, stamp))
             if disp_t:
                 d = nearest(pending_disp, stamp)
@@ -578,22 +617,22 @@ def extract(bag_path: Path | str, out: Path | str, opts: ExtractOptions | None =
             if m.topic == disp_t:
                 f = nearest(recent, stamp)
                 if f is not None:
-                    write_disparity(recent.pop(f)[1], decoded)
+                    write_disparity(recent.pop(f)[1], (decoded, payload_digest(m)))
                 else:
-                    pending_disp[stamp] = (m.log_ns, decoded)
+                    pending_disp[stamp] = (m.log_ns, (decoded, payload_digest(m)))
                 continue
-            item = (m.msgtype, decoded)
+            item = (m.msgtype, decoded, payload_digest(m))
             other = pending[right_t if m.topic == left_t else left_t]
             match = nearest(other, stamp)
             if match is not None:
                 queue = other[match]
-                _, om = queue.pop(0)          # images sharing a stamp pair up in arrival order
+                o_log, om = queue.pop(0)          # images sharing a stamp pair up in arrival order
                 if not queue:
                     del other[match]
                 if m.topic == left_t:
-                    handle_pair(stamp, item, om, m.log_ns)
+                    handle_pair(stamp, item, om, m.log_ns, m.log_ns)
                 else:
-                    handle_pair(match, om, item, m.log_ns)
+                    handle_pair(match, om, item, m.log_ns, o_log)
             else:
                 pending[m.topic].setdefault(stamp, []).append((m.log_ns, item))
             flush_old(m.log_ns)
@@ -614,8 +653,9 @@ def extract(bag_path: Path | str, out: Path | str, opts: ExtractOptions | None =
     if plots is not None:
         atomic_write_bytes(out / "plots.csv", plots.read_bytes())
         res.notes.append(f"plots from {plots}")
-    atomic_write_json(_provenance(res, opts, bag_path, info, time.time() - t_start), out / "extract.json")
-    log(f"extract: {res.frames} frame(s) in {out} ({res.written} new, {res.existing} already there) from "
+    atomic_write_json(_provenance(res, opts, bag_path, info, time.time() - t_start, "stereo", digests),
+                      out / "extract.json")
+    log(f"extract: {res.frames} frame(s) in {out} ({res.written} new or changed, {res.existing} already there) from "
         f"{res.pairs} pair(s); unmatched left {res.unmatched_left}, right {res.unmatched_right}; "
         f"positions: {res.position_source}; calibration: {res.calibration}")
     return res
@@ -630,11 +670,11 @@ def plots_beside(bag: Path) -> Path | None:
     return None
 
 
-def _write_npy(path: Path, array: np.ndarray) -> None:
+def _npy_bytes(array: np.ndarray) -> bytes:
     import io
     buf = io.BytesIO()
     np.save(buf, array.astype(np.float32))
-    atomic_write_bytes(path, buf.getvalue())
+    return buf.getvalue()
 
 
 def _write_tables(out: Path, res: ExtractResult, kept: list[tuple[str, int]], track) -> None:
@@ -719,7 +759,8 @@ def _unchanged(out: Path, bag_path: Path, opts: ExtractOptions) -> ExtractResult
             return None
         table = out / ("frames.csv" if (out / "frames.csv").is_file() else "stamps.csv")
         names = pd.read_csv(table, dtype={"frame": str}, keep_default_na=False)["frame"] if table.is_file() else []
-        present = {f.stem for f in (out / "left").iterdir()} & {f.stem for f in (out / "right").iterdir()}
+        present = {f.stem for f in (out / "left").iterdir() if not f.name.startswith(".")} & \
+            {f.stem for f in (out / "right").iterdir() if not f.name.startswith(".")}
         disparities = len(list((out / "disparity").glob("*.npy"))) if (out / "disparity").is_dir() else 0
         # every frame still there (a deleted one is written again), frames.csv naming only those
         if len(present) != before["frames"] or not set(names) <= present or disparities != before["disparities"]:
@@ -741,7 +782,8 @@ def replayed(before: dict, bag_path: Path, out: Path) -> ExtractResult:
     return res
 
 
-def _provenance(res: ExtractResult, opts: ExtractOptions, bag_path, info, seconds: float) -> dict:
+def _provenance(res: ExtractResult, opts: ExtractOptions, bag_path, info, seconds: float, mode: str,
+                payloads: dict[str, str]) -> dict:
     p = Path(bag_path)
     st = p.stat()
     cal = sorted((res.out / "calibration").glob("*")) if (res.out / "calibration").is_dir() else []
@@ -756,5 +798,7 @@ def _provenance(res: ExtractResult, opts: ExtractOptions, bag_path, info, second
         "result": d | {"frames": res.frames},
         "seconds": round(seconds, 2),
         "fingerprint": _fingerprint(p, opts),
+        "mode": mode,
+        "payload_sha1": payloads,        # "left/NAME" -> sha1 of the message its file holds
     }
 

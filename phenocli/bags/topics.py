@@ -105,7 +105,6 @@ def choose_stereo(info: BagInfo, left: str | None = None, right: str | None = No
 
 # Topics of one camera that are not its colour picture: depth and infrared streams of RGB-D cameras
 _NOT_A_PICTURE = {"depth", "aligned_depth_to_color", "infra", "infra1", "infra2", "ir", "disparity", "confidence"}
-_COLOUR_WORDS = {"color", "colour", "rgb", "image_color", "image_rect_color"}
 
 
 def choose_camera(info: BagInfo, topic: str | None = None,
@@ -116,11 +115,11 @@ def choose_camera(info: BagInfo, topic: str | None = None,
     Depth and infrared streams (``/camera/depth/image_rect_raw``, ``/camera/infra1/...``) are left
     out, and with ``colour`` (topic -> whether its first image is in colour, None when that cannot
     be told) so are the topics whose images are grey: a grey navigation stereo pair does not hide a
-    colour camera beside it. A topic named for colour (``color``, ``rgb``, ``image_color``) beats
-    one that is not, and rectified beats raw as for stereo; the raw and compressed copies of one
-    camera are one camera, and the raw one is taken. PhenoError naming the bag when the topic asked
-    for is not an image topic, when there is no (colour) camera, or when several are equally likely
-    (name one with ``--topic``).
+    colour camera beside it. The topics of one camera (:func:`camera_of`: raw, rectified and
+    compressed copies) are one camera, and its best is taken as for stereo (rectified colour before
+    raw, raw before compressed). PhenoError naming the bag when the topic asked for is not an image
+    topic, when there is no (colour) camera, or when there are several cameras (name one with
+    ``--topic``).
     """
     if topic:
         _require(info, topic, "--topic")
@@ -142,15 +141,27 @@ def choose_camera(info: BagInfo, topic: str | None = None,
     except PhenoError:
         pass
 
-    def key(name: str) -> tuple:
-        parts = {p.lower() for p in name.split("/") if p}
-        return (not parts & _COLOUR_WORDS, *_rank(name, pictures[name].msgtype))
+    # one camera's topics (raw, rectified, compressed copies) share its namespace; its best one stands for it
+    cameras: dict[str, str] = {}
+    for name in sorted(pictures, key=lambda n: (_rank(n, pictures[n].msgtype), n)):
+        cameras.setdefault(camera_of(name), name)
+    if len(cameras) > 1:
+        raise PhenoError(info.path, f"several cameras ({', '.join(cameras.values())}): name one with --topic TOPIC")
+    return next(iter(cameras.values()))
 
-    ranked = sorted(pictures, key=lambda n: (key(n), n))
-    best = [n for n in ranked if key(n) == key(ranked[0])]
-    if len(best) > 1:
-        raise PhenoError(info.path, f"several camera image topics ({', '.join(best)}): name one with --topic TOPIC")
-    return best[0]
+
+_TRANSPORTS = {"compressed", "compresseddepth", "theora", "ffmpeg", "h264", "zstd"}
+
+
+def camera_of(topic: str) -> str:
+    """The camera a topic belongs to: its namespace without the image_transport suffix and the
+    image leaf (``/top/color/image_raw/compressed`` and ``/top/color/image_rect_color`` are ``/top/color``)."""
+    parts = [p for p in topic.split("/") if p]
+    if parts and parts[-1].lower() in _TRANSPORTS:
+        parts = parts[:-1]
+    if parts and parts[-1].lower().startswith("image"):
+        parts = parts[:-1]
+    return "/" + "/".join(parts)
 
 
 def camera_info_for(info: BagInfo, image_topic: str) -> str | None:
@@ -180,7 +191,7 @@ def summary_rows(info: BagInfo, stereo: tuple[str, str] | None, camera: str | No
     for name, t in info.topics.items():
         use = role(t.msgtype)
         if stereo and name in stereo:
-            use = f"stereo {'left' if name == stereo[0] else 'right'}"
+            use = f"stereo {'left' if name == stereo[0] else 'right'}" + ("; camera (stems)" if name == camera else "")
         elif name == camera:
             use = "camera (stems)"
         rows.append({"topic": name, "type": t.msgtype, "messages": t.count,
