@@ -354,3 +354,8 @@ def test_extract_camera_gives_the_folder_stems_reads(tmp_path):
     assert sorted(p.stem for p in (tmp_path / "out" / "masks").glob("*.png")) == names
     r = CliRunner().invoke(app, ["extract", str(bag), "--out", str(tmp_path / "x"), "--topic", COLOUR])
     assert r.exit_code == 2 and "--topic is for --camera" in r.output
+
+
+def test_a_missing_bag_is_named_as_a_bag(tmp_path):
+    r = run(tmp_path / "nothere.bag", "--out", tmp_path / "o", "--method", "dem", "--every", "2")
+    assert r.exit_code == 2 and "nothere.bag: bag does not exist" in r.output and r.output.count("\n") == 1, r.output

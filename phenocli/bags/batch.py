@@ -17,7 +17,7 @@ import pandas as pd
 from ..errors import PhenoError
 from ..reports import atomic_write_csv, check_out_is_a_runs
 from .extract import ExtractOptions, ExtractResult, extract
-from .reader import is_bag
+from .reader import BAG_SUFFIXES, is_bag
 
 
 def bag_inputs(path: Path) -> list[Path] | None:
@@ -37,7 +37,7 @@ def bag_inputs(path: Path) -> list[Path] | None:
 def run_name(bag: Path) -> str:
     """A bag's output folder name: its file name without the bag suffixes."""
     name = bag.name
-    for suffix in (".bag.active", ".bag", ".mcap", ".db3"):
+    for suffix in BAG_SUFFIXES:
         if name.lower().endswith(suffix):
             return name[: -len(suffix)]
     return name

@@ -21,6 +21,7 @@ from ..errors import PhenoError
 from . import mcapscan, ros1scan
 
 KIND_ROS1, KIND_ROS2 = "ros1", "ros2"
+BAG_SUFFIXES = (".bag.active", ".bag", ".mcap", ".db3")     # the longest first, to strip from a name
 
 
 def _split_order(path: Path) -> tuple:
@@ -66,7 +67,7 @@ def is_bag(path: Path) -> bool:
     name = path.name.lower()
     if path.is_dir():
         return (path / "metadata.yaml").is_file()
-    return name.endswith((".bag", ".bag.active", ".mcap", ".db3"))
+    return name.endswith(BAG_SUFFIXES)
 
 
 def ros2_name(msgtype: str) -> str:

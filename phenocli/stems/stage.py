@@ -55,14 +55,14 @@ class StemsResult:
 def find_images(folder: Path) -> list[Path]:
     """The images of an input folder (or its images/ or left/ subfolder), sorted by name."""
     folder = Path(folder)
-    from ..bags.reader import is_bag
+    from ..bags.reader import BAG_SUFFIXES, is_bag
     if folder.exists() and is_bag(folder):
         raise PhenoError(folder, "is a ROS bag: run_stems reads folders of images, and `phenocli stems BAG` "
                                  "extracts a bag's images first (phenocli.stems.from_bags)")
     if not folder.is_dir():
         if not folder.exists():
-            bagname = folder.name.lower().endswith((".bag", ".bag.active", ".mcap", ".db3"))
-            raise PhenoError(folder, "bag does not exist" if bagname else "input folder does not exist")
+            raise PhenoError(folder, "bag does not exist" if folder.name.lower().endswith(BAG_SUFFIXES)
+                             else "input folder does not exist")
         raise PhenoError(folder, "input is not a folder")
     for sub in (folder, folder / "images", folder / "left"):
         if sub.is_dir():
