@@ -73,8 +73,7 @@ def _bag_options(calib, left, right, start, end, every, min_travel_m, quiet, **m
 def _run(pipeline_ref: str, input: Path, out: Path, calib, detections, sets, force, dry_run, overlays, quiet,
          extra: list[tuple[str, str, object]] | None = None, bag_opts=None, label: str | None = None) -> None:
     """Run a pipeline on a frame folder, or on each bag an input stands for (extracted first)."""
-    from .atomic import check_out_folder
-    from .bags.batch import bag_inputs, check_batch_out, dry_run_lines, prepare_bags, write_batch_failures
+    from .bags.batch import bag_inputs, check_out, dry_run_lines, prepare_bags, write_batch_failures
     from .pipeline import load_pipeline, parse_override
     try:
         from_set = [parse_override(s) for s in (sets or [])]
@@ -92,10 +91,7 @@ def _run(pipeline_ref: str, input: Path, out: Path, calib, detections, sets, for
             bag_opts = _bag_options(calib, None, None, None, None, 1, 0.0, quiet)
         single = len(bags) == 1 and bags[0] == input
         if dry_run:
-            if single:
-                check_out_folder(out, probe=False)
-            else:
-                check_batch_out(out, probe=False)
+            check_out(out, single, probe=False)
             typer.echo("\n".join(dry_run_lines(bags, out, bag_opts, single)))
             return
         runs = prepare_bags(bags, out, bag_opts, single, lambda t: typer.echo(t, err=True),
@@ -361,7 +357,8 @@ def extract(bag: Path = typer.Argument(..., help="A ROS bag: .bag, .bag.active, 
     for note in res.notes:
         typer.echo(f"  note: {note}")
     if res.failures:
-        typer.echo(f"  {len(res.failures)} {what} could not be decoded: see {out / 'failures.csv'}", err=True)
+        typer.echo(f"  {len(res.failures)} {what} could not be {'extracted (grey or undecodable)' if camera else 'decoded'}"
+                   f": see {out / 'failures.csv'}", err=True)
     if res.damage:
         typer.echo(f"phenocli: {bag}: {res.damage}; the {res.frames} {what} before it were extracted", err=True)
     if res.frames == 0:
@@ -407,8 +404,8 @@ def stems(input: Path = typer.Argument(..., help="Folder of colour images (or it
         if bags is None:
             raise typer.Exit(_stems_summary(run_prepared(setup, input, out), out))
         codes = []
-        batch = run_stems_on_bags(bags, input, out, _bag_options(None, None, None, start, end, every, 0.0, quiet),
-                                  topic, setup, log,
+        opts = _bag_options(None, None, None, start, end, every, 0.0, quiet)
+        batch = run_stems_on_bags(bags, bags == [input], out, opts, topic, setup, log,
                                   done=lambda r: codes.append(_stems_summary(r.result, r.out)) if r.result else None)
     except PhenoError as exc:
         _fatal(exc)
@@ -416,8 +413,8 @@ def stems(input: Path = typer.Argument(..., help="Folder of colour images (or it
     if not batch.single:
         typer.echo(f"{batch.processed} of {len(batch.runs)} bag(s) processed → {out}")
         if batch.failures_csv is not None:
-            typer.echo(f"  {sum(r.problem is not None or r.warning is not None for r in batch.runs)} problem(s) "
-                       f"recorded in {batch.failures_csv}", err=True)
+            n = sum(r.problem is not None or r.warning is not None for r in batch.runs)
+            typer.echo(f"  {n} bag(s) with problems, recorded in {batch.failures_csv}", err=True)
             worst = max(worst, EXIT_FAILED_FRAMES if batch.processed else EXIT_BAD_INPUT)
     raise typer.Exit(worst)
 

@@ -758,13 +758,13 @@ def test_a_float_compressed_depth_is_refused_not_rounded():
     import struct
     from types import SimpleNamespace
 
-    from phenocli.bags.extract import _image_bytes
+    from phenocli.bags.extract import image_bytes
     from phenocli.bags.images import ImageDecodeError
     inv = np.full((4, 4), 1000, np.uint16)
     payload = struct.pack("<iff", 0, 100.0, -10.0) + cv2.imencode(".png", inv)[1].tobytes()
     msg = SimpleNamespace(format="32FC1; compressedDepth png", data=np.frombuffer(payload, np.uint8))
     with pytest.raises(ImageDecodeError, match="float depth image"):
-        _image_bytes(msg, "sensor_msgs/msg/CompressedImage", "png")
+        image_bytes(msg, "sensor_msgs/msg/CompressedImage", "png")
 
 
 def test_camera_info_of_zeros_before_the_calibration_loads_is_passed_over(tmp_path):
@@ -910,8 +910,8 @@ def test_a_rerun_decodes_only_the_messages_that_changed(tmp_path, monkeypatch):
     changed = fr[:2] + [StereoFrame(fr[2].stamp_ns, fr[2].right, fr[2].left)] + fr[3:]   # one pair differs
     write_stereo_bag(tmp_path / "again.bag", changed, cameras=cameras()).replace(bag)
     encoded = []
-    real = ex._image_bytes
-    monkeypatch.setattr(ex, "_image_bytes", lambda *a, **k: encoded.append(1) or real(*a, **k))
+    real = ex.image_bytes
+    monkeypatch.setattr(ex, "image_bytes", lambda *a, **k: encoded.append(1) or real(*a, **k))
     res = extract(bag, out, ExtractOptions())
     assert (res.written, res.existing, len(encoded)) == (1, 3, 2)        # the changed pair's two images only
     name = frame_name(fr[2].stamp_ns)

@@ -15,7 +15,7 @@ import pytest
 from typer.testing import CliRunner
 
 from phenocli.bags.camera import extract_camera
-from phenocli.bags.extract import frame_name
+from phenocli.bags.extract import ExtractOptions, frame_name
 from phenocli.bags.reader import Bag
 from phenocli.bags.topics import choose_camera
 from phenocli.bags.writer import write_camera_bag
@@ -359,3 +359,60 @@ def test_extract_camera_gives_the_folder_stems_reads(tmp_path):
 def test_a_missing_bag_is_named_as_a_bag(tmp_path):
     r = run(tmp_path / "nothere.bag", "--out", tmp_path / "o", "--method", "dem", "--every", "2")
     assert r.exit_code == 2 and "nothere.bag: bag does not exist" in r.output and r.output.count("\n") == 1, r.output
+
+
+# regressions from the third review
+
+def test_a_colour_stereo_pair_beside_its_grey_rectified_topics(tmp_path):
+    grey, colour = cv2.cvtColor(scene(0)[0], cv2.COLOR_BGR2GRAY), scene(0)[0]
+    bag = write_camera_bag(tmp_path / "s.bag", {f"/stereo/{side}/{leaf}": (enc, [(T0, img)])
+                                                for side in ("left", "right")
+                                                for leaf, enc, img in (("image_rect", "mono8", grey),
+                                                                       ("image_color", "bgr8", colour))})
+    with Bag(bag) as b:
+        assert choose_camera(b.info, None, lambda t: "color" in t) == "/stereo/left/image_color"
+
+
+def test_a_run_killed_half_way_leaves_nothing_a_rerun_trusts(tmp_path, monkeypatch):
+    from phenocli.bags import camera
+    front = [(T0 + i * STEP, scene(i)[0]) for i in range(3)]
+    back = [(T0 + i * STEP, np.ascontiguousarray(scene(i)[0][::-1])) for i in range(3)]
+    bag = write_camera_bag(tmp_path / "two.bag", {"/a/image_color": ("bgr8", front), "/b/image_color": ("bgr8", back)})
+    out = tmp_path / "x"
+    extract_camera(bag, out, topic="/a/image_color")
+    real, calls = camera.write_if_changed, []
+
+    def dies_after_one(*a, **k):
+        if calls:
+            raise KeyboardInterrupt
+        calls.append(1)
+        return real(*a, **k)
+    monkeypatch.setattr(camera, "write_if_changed", dies_after_one)
+    with pytest.raises(KeyboardInterrupt):
+        extract_camera(bag, out, topic="/b/image_color")        # one of b's images written, then killed
+    monkeypatch.undo()
+    extract_camera(bag, out, topic="/a/image_color")
+    for stamp, img in front:
+        assert np.array_equal(cv2.imread(str(out / "images" / f"{frame_name(stamp)}.png")), img)
+
+
+def test_files_beside_the_images_are_kept_and_do_not_stop_reuse(tmp_path):
+    bag = realsense_bag(tmp_path / "rs.bag", n=2)
+    out = tmp_path / "x"
+    extract_camera(bag, out)
+    (out / "images" / "classes.txt").write_text("stem\n")
+    (out / "images" / ".x.png.tmp").write_bytes(b"half")
+    again = extract_camera(bag, out)
+    assert any("not read again" in n for n in again.notes)
+    assert (out / "images" / "classes.txt").read_text() == "stem\n"
+    extract_camera(bag, out, ExtractOptions(every=2))                # removes an image, not the user's file
+    assert (out / "images" / "classes.txt").exists() and len(list((out / "images").glob("*.png"))) == 1
+
+
+def test_a_window_with_no_colour_image_leaves_the_run_as_it_was(tmp_path):
+    bag = realsense_bag(tmp_path / "rs.bag", n=3)             # the depth stream ends 1 µs after the last image
+    out = tmp_path / "out"
+    assert run(bag, "--out", out, "--method", "dem").exit_code == 0
+    r = run(bag, "--out", out, "--method", "dem", "--start", str((2 * STEP + 500) / 1e9))
+    assert r.exit_code == 2 and "no colour images extracted" in r.output, r.output
+    assert len(list((out / "frames" / "images").iterdir())) == 3 and len(list((out / "masks").glob("*.png"))) == 3

@@ -60,10 +60,21 @@ def run_names(bags: list[Path]) -> list[str]:
     return [n if names.count(n) == 1 else b.name for n, b in zip(names, bags)]
 
 
-def extraction_losses(res: ExtractResult, failures_csv: Path, what: str = "frame(s)") -> list[str]:
-    """What an extraction could not give: the bag's damage and the number of ``what`` not decoded."""
+def extraction_losses(res: ExtractResult, failures_csv: Path, what: str = "frame(s)",
+                      why: str = "not decoded") -> list[str]:
+    """What an extraction could not give: the bag's damage and the number of ``what`` left out ``why``."""
     return ([res.damage] if res.damage else []) + \
-        ([f"{len(res.failures)} {what} not decoded (see {failures_csv})"] if res.failures else [])
+        ([f"{len(res.failures)} {what} {why} (see {failures_csv})"] if res.failures else [])
+
+
+def check_out(out: Path, single: bool, probe: bool = True) -> None:
+    """PhenoError when ``out`` cannot take one bag's run (``single``) or a folder of bags' runs
+    (:func:`check_batch_out`); ``probe``: also make sure it can be written (not for a dry run)."""
+    if single:
+        from ..atomic import check_out_folder
+        check_out_folder(out, probe=probe)
+    else:
+        check_batch_out(out, probe=probe)
 
 
 BATCH_FAILURES = ["source", "stage", "problem"]
@@ -94,11 +105,7 @@ def prepare_bags(bags: list[Path], out: Path, opts: ExtractOptions, single: bool
     pipeline that reads depth (``needs_calibration``); detect and segment take its frames as they are.
     """
     runs = []
-    if single:
-        from ..atomic import check_out_folder
-        check_out_folder(out)
-    else:
-        check_batch_out(out)
+    check_out(out, single)
     for bag, name in zip(bags, run_names(bags)):
         run_out = out if single else out / name
         try:

@@ -12,7 +12,6 @@ is not read again, and OUT ends up holding exactly the images this run selects.
 from __future__ import annotations
 
 import json
-import os
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -24,9 +23,10 @@ from ..errors import PhenoError
 from ..reports import atomic_write_csv, atomic_write_json
 from . import images as img_codec
 from . import topics as tp
-from .extract import (ExtractOptions, ExtractResult, _fingerprint, _image_bytes, _options, _provenance,
-                      _stamp_ns, _what_it_selects, begin, check_start, choose_topics, has_file, payload_digest,
-                      replayed, unique_name, write_if_changed)
+from .extract import (IMAGE_EXTS, ExtractOptions, ExtractResult, begin, check_start, choose_topics, fingerprint,
+                      frame_files, has_file, header_stamp_ns, image_bytes, options_record, payload_digest,
+                      provenance, remove_unselected, replayed, start_writing, undecodable, unique_name,
+                      what_it_selects, write_failures, write_if_changed)
 from .reader import Bag
 
 IMAGES = "images"
@@ -37,10 +37,10 @@ def _unchanged(out: Path, bag_path: Path, opts: ExtractOptions, topic: str | Non
     topic asked for nor phenocli have changed; None when the bag must be read again."""
     try:
         prov = json.loads((out / "extract.json").read_text())
-        if (prov.get("fingerprint") != _fingerprint(bag_path, opts) or prov.get("topic_asked", "-") != topic
-                or _what_it_selects(prov["options"]) != _what_it_selects(_options(opts))):
+        if (prov.get("fingerprint") != fingerprint(bag_path, opts) or prov.get("topic_asked", "-") != topic
+                or what_it_selects(prov["options"]) != what_it_selects(options_record(opts))):
             return None
-        present = {f.stem for f in (out / IMAGES).iterdir() if f.is_file() and not f.name.startswith(".")}
+        present = {f.stem for f in frame_files(out / IMAGES)}
         names = pd.read_csv(out / "stamps.csv", dtype={"frame": str}, keep_default_na=False)["frame"]
         if len(present) != prov["result"]["frames"] or set(names) != present:
             return None
@@ -70,8 +70,9 @@ def extract_camera(bag_path: Path | str, out: Path | str, opts: ExtractOptions |
     (``start_s``/``end_s``), ``every``, the format of raw images and the progress bar, and its
     stereo and position fields are not used. The result's ``left_topic`` is the camera's topic and
     ``right_topic`` is empty. PhenoError (one line, naming the bag) for a bag that cannot be
-    opened, a topic that is not there, an OUT holding another bag's images or bad options; an image
-    that cannot be decoded or is grey is a row of failures.csv; damage part-way through ends the
+    opened, a topic that is not there, bad options, an OUT holding another bag's images or a stereo
+    extraction, and a window with no colour image (OUT is then left as it was); an image that
+    cannot be decoded or is grey is a row of failures.csv; damage part-way through ends the
     extraction there, with what came before it kept (:attr:`ExtractResult.damage`).
     """
     t_start = time.time()
@@ -80,6 +81,7 @@ def extract_camera(bag_path: Path | str, out: Path | str, opts: ExtractOptions |
     if again is not None:
         log(f"extract: {again.frames} image(s) of {again.left_topic} in {out / IMAGES}")   # the notes say why
         return again
+    start_writing(out)
     with Bag(bag_path) as bag:
         info = bag.info
         camera = choose_topics(bag, lambda i: tp.choose_camera(i, topic, lambda t: first_image_is_colour(bag, t)))
@@ -96,18 +98,18 @@ def extract_camera(bag_path: Path | str, out: Path | str, opts: ExtractOptions |
         bar = None
         if opts.progress:
             from tqdm import tqdm
-            bar = tqdm(total=info.topics[camera].count, unit="image", desc=f"extract {Path(bag_path).name}",
-                       dynamic_ncols=True)
-        bag.damage = None          # looking at the candidates' first images may have met the damage
+            whole = opts.start_s is None and opts.end_s is None
+            bar = tqdm(total=info.topics[camera].count if whole else None, unit="image",
+                       desc=f"extract {Path(bag_path).name}", dynamic_ncols=True)
         for m in bag.messages([camera], lo, hi):
             if bar is not None:
                 bar.update(1)
             try:
                 msg = bag.decode(m)
             except PhenoError as exc:
-                res.failures.append((str(m.log_ns), str(exc)))
+                res.failures.append(undecodable(m.log_ns, exc))
                 continue
-            stamp = _stamp_ns(msg)
+            stamp = header_stamp_ns(msg)
             name = unique_name(stamp, m.log_ns, used, res.notes)
             res.pairs += 1
             if (res.pairs - 1) % opts.every:
@@ -118,7 +120,7 @@ def extract_camera(bag_path: Path | str, out: Path | str, opts: ExtractOptions |
                 res.existing += 1          # the message of the file there: nothing to decode
             else:
                 try:
-                    data, ext = _image_bytes(msg, m.msgtype, opts.image_format, colour=True)
+                    data, ext = image_bytes(msg, m.msgtype, opts.image_format, colour=True)
                 except img_codec.ImageDecodeError as exc:
                     res.failures.append((name, str(exc)))
                     continue
@@ -134,20 +136,19 @@ def extract_camera(bag_path: Path | str, out: Path | str, opts: ExtractOptions |
         if res.damage:
             res.notes = [n for n in res.notes if res.damage not in n]
 
-    keep = {n for n, _ in kept}
-    removed = [f for f in (out / IMAGES).iterdir() if f.is_file() and f.stem not in keep and not f.name.startswith(".")]
-    for f in removed:
-        f.unlink()
+    if not kept:     # nothing to run on: what an earlier run extracted (and was run on) stays as it is
+        why = f": {res.failures[0][1]}" if res.failures else ""
+        lost = "; ".join(([res.damage] if res.damage else []) +
+                         ([f"{len(res.failures)} image(s) grey or undecodable"] if res.failures else []))
+        raise PhenoError(res.bag, f"no colour images extracted from {camera}{why}" + (f" ({lost})" if lost else ""))
+    removed = remove_unselected(out, {n for n, _ in kept}, ((IMAGES, IMAGE_EXTS),))
     if removed:
-        res.notes.append(f"removed {len(removed)} image(s) an earlier run wrote that this run does not select")
+        res.notes.append(f"removed {removed} image(s) an earlier run wrote that this run does not select")
     kept.sort(key=lambda k: k[1])
     atomic_write_csv(pd.DataFrame({"frame": [n for n, _ in kept],
                                    "stamp_ns": np.array([s for _, s in kept], np.int64)}), out / "stamps.csv")
-    if res.failures:
-        atomic_write_csv(pd.DataFrame(res.failures, columns=["frame", "problem"]), out / "failures.csv")
-    elif (out / "failures.csv").exists():
-        os.remove(out / "failures.csv")
-    atomic_write_json(_provenance(res, opts, bag_path, info, time.time() - t_start, "camera", digests)
+    write_failures(out, res.failures)
+    atomic_write_json(provenance(res, opts, bag_path, info, time.time() - t_start, "camera", digests)
                       | {"topic_asked": topic}, out / "extract.json")
     log(f"extract: {res.frames} image(s) of {camera} in {out / IMAGES} ({res.written} new or changed, "
         f"{res.existing} already there) from {res.pairs} message(s)")

@@ -40,6 +40,7 @@ from . import topics as tp
 from .reader import Bag
 
 PAIR_WINDOW_NS = 2_000_000_000      # an image waits this long (record time) for its partner
+IMAGE_EXTS = (".png", ".jpg", ".tif")  # what frames are written as
 
 
 @dataclass
@@ -111,7 +112,7 @@ def frame_name(stamp_ns: int) -> str:
     return f"{stamp_ns // 1_000_000_000}_{stamp_ns % 1_000_000_000:09d}"
 
 
-def _stamp_ns(msg) -> int:
+def header_stamp_ns(msg) -> int:
     s = msg.header.stamp
     return int(s.sec) * 1_000_000_000 + int(getattr(s, "nanosec", getattr(s, "nsec", 0)))
 
@@ -131,7 +132,9 @@ def begin(bag_path, out, opts: ExtractOptions | None, log: Callable[[str], None]
         raise PhenoError(out, f"holds a {'camera (--camera)' if had == 'camera' else 'stereo'} extraction, and this "
                               f"is a {'camera' if mode == 'camera' else 'stereo'} one: use another --out")
     digests = prov.get("payload_sha1") if prov else None
-    return opts, out, log or (lambda s: None), digests if isinstance(digests, dict) else {}
+    # a raw image's file is the message encoded in the format asked for: another format, another file
+    same_format = prov.get("options", {}).get("image_format", "png") == opts.image_format if prov else False
+    return opts, out, log or (lambda s: None), digests if isinstance(digests, dict) and same_format else {}
 
 
 def _last_extraction(out: Path) -> dict:
@@ -150,7 +153,8 @@ def payload_digest(m) -> str:
     return hashlib.sha1(m.raw).hexdigest()
 
 
-def has_file(folder: Path, name: str, exts=(".png", ".jpg", ".tif")) -> bool:
+def has_file(folder: Path, name: str, exts=IMAGE_EXTS) -> bool:
+    """True when ``folder`` holds NAME in one of ``exts``."""
     return any((folder / f"{name}{e}").is_file() for e in exts)
 
 
@@ -179,7 +183,7 @@ def write_if_changed(folder: Path, name: str, data: bytes, ext: str) -> bool:
     extensions); True when written. A bag written again with other pixels under the same stamps,
     or another topic of the same camera clock, replaces what an earlier run wrote."""
     target = folder / f"{name}{ext}"
-    for other in (".png", ".jpg", ".tif"):
+    for other in IMAGE_EXTS:
         if other != ext and (folder / f"{name}{other}").exists():
             (folder / f"{name}{other}").unlink()
     if target.is_file() and target.stat().st_size == len(data) and target.read_bytes() == data:
@@ -278,12 +282,12 @@ def _read_track(bag: Bag, source: str, topic: str, base_frame: str | None, notes
                 notes.append(m.topic)
             continue
         if source == "navsat":
-            stamps.append(_stamp_ns(msg))
+            stamps.append(header_stamp_ns(msg))
             a.append(msg.latitude)
             b.append(msg.longitude)
             c.append(msg.status.status)
         elif source == "odometry":
-            stamps.append(_stamp_ns(msg))
+            stamps.append(header_stamp_ns(msg))
             a.append(msg.pose.pose.position.x)
             b.append(msg.pose.pose.position.y)
         else:
@@ -291,7 +295,7 @@ def _read_track(bag: Bag, source: str, topic: str, base_frame: str | None, notes
                 child, parent = t.child_frame_id.lstrip("/"), t.header.frame_id.lstrip("/")
                 if child in children or (child in TF_PARENTS and parent in TF_PARENTS):
                     tr, q = t.transform.translation, t.transform.rotation
-                    tfs.append((_stamp_ns(t), parent, child, tr.x, tr.y, tr.z, q.x, q.y, q.z, q.w))
+                    tfs.append((header_stamp_ns(t), parent, child, tr.x, tr.y, tr.z, q.x, q.y, q.z, q.w))
     if source == "navsat":
         return pos.track_from_navsat(np.array(stamps, np.int64), a, b, c)
     if source == "odometry":
@@ -346,14 +350,11 @@ def _usable_camera_info(msg) -> str | None:
     return None
 
 
-TRANSPORTS = ("compressed", "compresseddepth", "theora", "zstd", "ffmpeg", "h264", "h265", "qoi")
-
-
 def _is_rectified_topic(topic: str) -> bool:
     """image_rect, image_rect_color, image_rect_mono …: the driver has rectified these already;
     image_transport's subtopics (``image_rect_color/compressed``) are the image they are under."""
     parts = [p for p in topic.lower().split("/") if p]
-    while len(parts) > 1 and parts[-1] in TRANSPORTS:
+    while len(parts) > 1 and parts[-1] in tp.TRANSPORTS:
         parts.pop()
     return bool(parts) and "rect" in parts[-1]
 
@@ -417,7 +418,7 @@ def _write_calibration(bag: Bag, infos: dict, opts: ExtractOptions, out: Path, r
 # ---------------------------------------------------------------------------------------------
 # pass 2: images
 
-def _image_bytes(msg, msgtype: str, image_format: str, colour: bool = False) -> tuple[bytes, str]:
+def image_bytes(msg, msgtype: str, image_format: str, colour: bool = False) -> tuple[bytes, str]:
     """(file bytes, extension) for one image message; compressed payloads pass through untouched.
     ``colour``: a grey or single-channel image is an ImageDecodeError (for colour-only methods)."""
     if msgtype == tp.COMPRESSED:
@@ -460,17 +461,49 @@ def _check_owner(out: Path, bag_path: Path) -> None:
         raise PhenoError(out, f"holds frames extracted from another bag ({before}); use another --out")
 
 
-def _remove_unselected(out: Path, keep: set[str]) -> int:
-    """Delete frames a previous run wrote that this run's window and sampling do not select."""
+def frame_files(folder: Path, exts=IMAGE_EXTS) -> list[Path]:
+    """The frame files of an extraction's folder: those of ``exts``, not hidden (a killed run's
+    temporary files) and nothing else a user keeps beside them (a labelling tool's classes.txt)."""
+    if not folder.is_dir():
+        return []
+    return [f for f in folder.iterdir() if f.is_file() and f.suffix.lower() in exts and not f.name.startswith(".")]
+
+
+def remove_unselected(out: Path, keep: set[str], folders=(("left", IMAGE_EXTS), ("right", IMAGE_EXTS),
+                                                           ("disparity", (".npy",)))) -> int:
+    """Delete the frame files a previous run wrote that this run's window and sampling do not
+    select; returns how many frames of the first folder went."""
     n = 0
-    for sub in ("left", "right", "disparity"):
-        folder = out / sub
-        if folder.is_dir():
-            for f in folder.iterdir():
-                if f.is_file() and f.stem not in keep and not f.name.startswith("."):
-                    f.unlink()
-                    n += sub == "left"
+    for k, (sub, exts) in enumerate(folders):
+        for f in frame_files(out / sub, exts):
+            if f.stem not in keep:
+                f.unlink()
+                n += k == 0
     return n
+
+
+def write_failures(out: Path, failures: list[tuple[str, str]]) -> None:
+    """OUT/failures.csv (frame, problem) of an extraction; none left from an earlier run when nothing failed."""
+    if failures:
+        atomic_write_csv(pd.DataFrame(failures, columns=["frame", "problem"]), out / "failures.csv")
+    elif (out / "failures.csv").exists():
+        os.remove(out / "failures.csv")
+
+
+def start_writing(out: Path) -> None:
+    """Before an extraction writes its first file into ``out``: the last one's record loses what
+    vouches for the files (its result, digests and fingerprint), so a run killed half-way leaves
+    nothing that a rerun would trust; the bag and the mode stay for the ownership checks."""
+    prov = _last_extraction(out)
+    if prov:
+        atomic_write_json({k: v for k, v in prov.items() if k not in ("result", "payload_sha1", "fingerprint")},
+                          out / "extract.json")
+
+
+def undecodable(log_ns: int, exc: Exception) -> tuple[str, str]:
+    """The failures.csv row of a message that cannot be deserialised: it has no frame name (its
+    header is what could not be read), so the record time goes in the problem."""
+    return "", f"message recorded at {frame_name(log_ns)}: {exc}"
 
 
 def extract(bag_path: Path | str, out: Path | str, opts: ExtractOptions | None = None,
@@ -489,6 +522,7 @@ def extract(bag_path: Path | str, out: Path | str, opts: ExtractOptions | None =
     if again is not None:
         log(f"extract: {again.frames} frame(s) in {out}")     # its notes say why the bag was not read
         return again
+    start_writing(out)
     with Bag(bag_path) as bag:
         info = bag.info
         left_t, right_t = choose_topics(bag, lambda i: tp.choose_stereo(i, opts.left, opts.right))
@@ -576,12 +610,12 @@ def extract(bag_path: Path | str, out: Path | str, opts: ExtractOptions | None =
                 res.existing += 1
             else:
                 try:
-                    lbytes, lext = _image_bytes(lmsg[1], lmsg[0], opts.image_format)
+                    lbytes, lext = image_bytes(lmsg[1], lmsg[0], opts.image_format)
                 except img_codec.ImageDecodeError as exc:
                     res.failures.append((name, f"{left_t}: {exc}"))
                     return
                 try:
-                    rbytes, rext = _image_bytes(rmsg[1], rmsg[0], opts.image_format)
+                    rbytes, rext = image_bytes(rmsg[1], rmsg[0], opts.image_format)
                 except img_codec.ImageDecodeError as exc:
                     res.failures.append((name, f"{right_t}: {exc}"))
                     return
@@ -611,9 +645,9 @@ def extract(bag_path: Path | str, out: Path | str, opts: ExtractOptions | None =
             try:
                 decoded = bag.decode(m)      # once: its header pairs it, its pixels are written
             except PhenoError as exc:
-                res.failures.append((str(m.log_ns), str(exc)))
+                res.failures.append(undecodable(m.log_ns, exc))
                 continue
-            stamp = _stamp_ns(decoded)
+            stamp = header_stamp_ns(decoded)
             if m.topic == disp_t:
                 f = nearest(recent, stamp)
                 if f is not None:
@@ -645,7 +679,7 @@ def extract(bag_path: Path | str, out: Path | str, opts: ExtractOptions | None =
         if res.damage:      # the same damage met by an earlier pass is reported once, as the damage
             res.notes = [n for n in res.notes if res.damage not in n]
 
-    removed = _remove_unselected(out, {name for name, _ in kept})
+    removed = remove_unselected(out, {name for name, _ in kept})
     if removed:
         res.notes.append(f"removed {removed} frame(s) an earlier run wrote that this window and sampling leave out")
     _write_tables(out, res, kept, track)
@@ -653,7 +687,7 @@ def extract(bag_path: Path | str, out: Path | str, opts: ExtractOptions | None =
     if plots is not None:
         atomic_write_bytes(out / "plots.csv", plots.read_bytes())
         res.notes.append(f"plots from {plots}")
-    atomic_write_json(_provenance(res, opts, bag_path, info, time.time() - t_start, "stereo", digests),
+    atomic_write_json(provenance(res, opts, bag_path, info, time.time() - t_start, "stereo", digests),
                       out / "extract.json")
     log(f"extract: {res.frames} frame(s) in {out} ({res.written} new or changed, {res.existing} already there) from "
         f"{res.pairs} pair(s); unmatched left {res.unmatched_left}, right {res.unmatched_right}; "
@@ -709,13 +743,10 @@ def _write_tables(out: Path, res: ExtractResult, kept: list[tuple[str, int]], tr
         atomic_write_csv(table, out / "frames.csv")
     else:
         atomic_write_csv(table, out / "stamps.csv")
-    if res.failures:
-        atomic_write_csv(pd.DataFrame(res.failures, columns=["frame", "problem"]), out / "failures.csv")
-    elif (out / "failures.csv").exists():
-        os.remove(out / "failures.csv")
+    write_failures(out, res.failures)
 
 
-def _fingerprint(bag_path: Path, opts: ExtractOptions) -> dict:
+def fingerprint(bag_path: Path, opts: ExtractOptions) -> dict:
     """What an extraction read, cheaply: the bag's files (name, bytes, mtime), the --calib files and
     the plots table beside the bag (their sha256), and the phenocli version. Equal fingerprints and
     options mean a rerun would write what is there already."""
@@ -732,12 +763,12 @@ def _fingerprint(bag_path: Path, opts: ExtractOptions) -> dict:
             "plots": [str(plots), sha256_file(plots)] if plots is not None else None}
 
 
-def _options(opts: ExtractOptions) -> dict:
+def options_record(opts: ExtractOptions) -> dict:
     """The options as extract.json records them; :func:`_unchanged` compares all but ``progress``."""
     return {k: (str(v) if isinstance(v, Path) else v) for k, v in asdict(opts).items()}
 
 
-def _what_it_selects(options: dict) -> dict:
+def what_it_selects(options: dict) -> dict:
     return {k: v for k, v in options.items() if k != "progress"}
 
 
@@ -751,17 +782,16 @@ def _unchanged(out: Path, bag_path: Path, opts: ExtractOptions) -> ExtractResult
     try:
         prov = json.loads((out / "extract.json").read_text())
         before = prov["result"]
-        same = (prov.get("fingerprint") == _fingerprint(bag_path, opts)
-                and _what_it_selects(prov["options"]) == _what_it_selects(_options(opts))
+        same = (prov.get("fingerprint") == fingerprint(bag_path, opts)
+                and what_it_selects(prov["options"]) == what_it_selects(options_record(opts))
                 and all((out / "calibration" / n).is_file() and sha256_file(out / "calibration" / n) == h
                         for n, h in prov["calibration_sha256"].items()))
         if not same:
             return None
         table = out / ("frames.csv" if (out / "frames.csv").is_file() else "stamps.csv")
         names = pd.read_csv(table, dtype={"frame": str}, keep_default_na=False)["frame"] if table.is_file() else []
-        present = {f.stem for f in (out / "left").iterdir() if not f.name.startswith(".")} & \
-            {f.stem for f in (out / "right").iterdir() if not f.name.startswith(".")}
-        disparities = len(list((out / "disparity").glob("*.npy"))) if (out / "disparity").is_dir() else 0
+        present = {f.stem for f in frame_files(out / "left")} & {f.stem for f in frame_files(out / "right")}
+        disparities = len(frame_files(out / "disparity", (".npy",)))
         # every frame still there (a deleted one is written again), frames.csv naming only those
         if len(present) != before["frames"] or not set(names) <= present or disparities != before["disparities"]:
             return None
@@ -782,7 +812,7 @@ def replayed(before: dict, bag_path: Path, out: Path) -> ExtractResult:
     return res
 
 
-def _provenance(res: ExtractResult, opts: ExtractOptions, bag_path, info, seconds: float, mode: str,
+def provenance(res: ExtractResult, opts: ExtractOptions, bag_path, info, seconds: float, mode: str,
                 payloads: dict[str, str]) -> dict:
     p = Path(bag_path)
     st = p.stat()
@@ -793,11 +823,11 @@ def _provenance(res: ExtractResult, opts: ExtractOptions, bag_path, info, second
         "phenocli_version": __version__,
         "bag": {"path": str(p.resolve()), "bytes": info.size_bytes, "mtime": st.st_mtime, "storage": info.storage,
                 "kind": info.kind, "topics": {k: {"type": t.msgtype, "messages": t.count} for k, t in info.topics.items()}},
-        "options": _options(opts),
+        "options": options_record(opts),
         "calibration_sha256": {f.name: sha256_file(f) for f in cal},
         "result": d | {"frames": res.frames},
         "seconds": round(seconds, 2),
-        "fingerprint": _fingerprint(p, opts),
+        "fingerprint": fingerprint(p, opts),
         "mode": mode,
         "payload_sha1": payloads,        # "left/NAME" -> sha1 of the message its file holds
     }

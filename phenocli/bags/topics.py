@@ -1,4 +1,5 @@
-"""What each topic of a bag is to phenocli, and which ones make the stereo pair.
+"""What each topic of a bag is to phenocli: which ones make the stereo pair, which is the camera
+``phenocli stems`` takes.
 
 Pure functions over topic lists; :func:`summary_rows` is what ``phenocli topics`` prints.
 """
@@ -7,6 +8,7 @@ from __future__ import annotations
 
 import re
 from collections.abc import Callable
+from dataclasses import replace
 
 from ..errors import PhenoError
 from .reader import BagInfo, Topic
@@ -103,6 +105,9 @@ def choose_stereo(info: BagInfo, left: str | None = None, right: str | None = No
     return l_name, r_name
 
 
+# image_transport's subtopics: ``image_raw/compressed`` is the image it is under
+TRANSPORTS = ("compressed", "compresseddepth", "theora", "zstd", "ffmpeg", "h264", "h265", "qoi")
+
 # Topics of one camera that are not its colour picture: depth and infrared streams of RGB-D cameras
 _NOT_A_PICTURE = {"depth", "aligned_depth_to_color", "infra", "infra1", "infra2", "ir", "disparity", "confidence"}
 
@@ -134,10 +139,8 @@ def choose_camera(info: BagInfo, topic: str | None = None,
     if not pictures:
         listed = ", ".join(images) or "no image topics with messages"
         raise PhenoError(info.path, f"no camera image topic found (has {listed}); name one with --topic TOPIC")
-    try:
-        left = choose_stereo(info)[0]
-        if left in pictures:
-            return left
+    try:         # a pair among the colour topics (a grey image_rect pair beside image_color is not one)
+        return choose_stereo(replace(info, topics={n: info.topics[n] for n in pictures}))[0]
     except PhenoError:
         pass
 
@@ -150,14 +153,13 @@ def choose_camera(info: BagInfo, topic: str | None = None,
     return next(iter(cameras.values()))
 
 
-_TRANSPORTS = {"compressed", "compresseddepth", "theora", "ffmpeg", "h264", "zstd"}
 
 
 def camera_of(topic: str) -> str:
     """The camera a topic belongs to: its namespace without the image_transport suffix and the
     image leaf (``/top/color/image_raw/compressed`` and ``/top/color/image_rect_color`` are ``/top/color``)."""
     parts = [p for p in topic.split("/") if p]
-    if parts and parts[-1].lower() in _TRANSPORTS:
+    if parts and parts[-1].lower() in TRANSPORTS:
         parts = parts[:-1]
     if parts and parts[-1].lower().startswith("image"):
         parts = parts[:-1]
@@ -185,7 +187,7 @@ def first_of(info: BagInfo, msgtype: str) -> str | None:
 
 def summary_rows(info: BagInfo, stereo: tuple[str, str] | None, camera: str | None = None) -> list[dict]:
     """One dict per topic: topic, type, messages, rate_hz, use (what phenocli does with it; ``camera``:
-    the topic phenocli stems takes, where there is no stereo pair)."""
+    the topic phenocli stems takes, marked beside or on the stereo pair)."""
     span_s = ((info.end_ns - info.start_ns) / 1e9) if info.start_ns is not None and info.end_ns else 0.0
     rows = []
     for name, t in info.topics.items():

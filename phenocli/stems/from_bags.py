@@ -14,8 +14,7 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from ..atomic import check_out_folder
-from ..bags.batch import bag_inputs, check_batch_out, extraction_losses, run_names, write_batch_failures
+from ..bags.batch import bag_inputs, check_out, extraction_losses, run_names, write_batch_failures
 from ..bags.camera import extract_camera
 from ..bags.extract import ExtractOptions
 from ..errors import PhenoError
@@ -58,21 +57,18 @@ class BagsStemsResult:
         return sum(r.result is not None for r in self.runs)
 
 
-def run_stems_on_bags(bags: list[Path], input: Path, out: Path, opts: ExtractOptions, topic: str | None,
+def run_stems_on_bags(bags: list[Path], single: bool, out: Path, opts: ExtractOptions, topic: str | None,
                       setup: StemsSetup, log: Callable[[str], None],
                       done: Callable[[BagStems], None] = lambda r: None) -> BagsStemsResult:
     """Extract each bag's camera images and run stems on them; see the module docstring.
 
-    For one bag (``input`` is the bag) its problems are PhenoErrors; in a folder of bags each is
-    recorded and the next bag goes on. ``done`` is called with each bag's run as it finishes.
+    ``single``: the input is the one bag (its problems are PhenoErrors, and OUT is its run); else
+    each bag's problem is recorded and the next bag goes on. ``done`` is called with each bag's run
+    as it finishes.
     """
     if errs := opts.check():
         raise PhenoError(None, "; ".join(errs))
-    single = len(bags) == 1 and Path(bags[0]) == Path(input)
-    if single:
-        check_out_folder(out)
-    else:
-        check_batch_out(out)
+    check_out(out, single)
     res = BagsStemsResult(single=single)
     batch_rows: list[tuple[str, str, str]] = []
     for bag, name in zip(bags, run_names(bags)):
@@ -85,18 +81,14 @@ def run_stems_on_bags(bags: list[Path], input: Path, out: Path, opts: ExtractOpt
             ext = extract_camera(bag, run_out / "frames", opts, topic, log=log)
             for note in ext.notes:
                 log(f"  note: {note}")
-            lost = extraction_losses(ext, run_out / "frames" / "failures.csv", "image(s)")
-            if ext.frames == 0:
-                why = f": {ext.failures[0][1]}" if ext.failures else ""
-                raise PhenoError(bag, f"no colour images extracted from {ext.left_topic}{why}"
-                                 + (f" ({'; '.join(lost)})" if lost else ""))
+            lost = extraction_losses(ext, run_out / "frames" / "failures.csv", "image(s)", "grey or undecodable")
             if lost:
                 run.warning = f"{bag}: {'; '.join(lost)}; the {ext.frames} image(s) extracted were processed"
                 log(f"phenocli: {run.warning}")
                 batch_rows.append((str(bag), "extract", run.warning))
             source = {"bag": str(Path(bag).resolve()), "topic": ext.left_topic,
                       "extract_json": str((run_out / "frames" / "extract.json").resolve()),
-                      "damage": ext.damage, "not_decoded": len(ext.failures)}
+                      "damage": ext.damage, "not_extracted": len(ext.failures)}
             lost_rows = list(ext.failures) + ([("", ext.damage)] if ext.damage else [])
             stage = "stems"
             run.result = run_prepared(setup, run_out / "frames", run_out, source=source, source_failures=lost_rows)

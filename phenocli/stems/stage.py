@@ -10,7 +10,9 @@ images are extracted first by :mod:`.from_bags`) and writes, atomically:
 * with ``truth``: ``OUT/metrics.csv``: pixel TP, FP, FN, precision, recall, F1 per image and
   method, and pooled over all images (frame ``ALL``);
 * with ``overlays``: ``OUT/overlays/NAME.png``, stems painted red;
-* ``OUT/failures.csv`` (frame, problem) for images that could not be read; ``OUT/run.json``.
+* ``OUT/failures.csv`` (frame, problem) for images that could not be read or scored, after what was
+  lost before the run (a bag's grey or undecodable images, and its damage with an empty frame);
+  ``OUT/run.json``.
 
 A rerun reuses each method's masks while what that method depends on (:func:`_method_keys`) and
 the image file are unchanged.
@@ -57,8 +59,8 @@ def find_images(folder: Path) -> list[Path]:
     folder = Path(folder)
     from ..bags.reader import BAG_SUFFIXES, is_bag
     if folder.exists() and is_bag(folder):
-        raise PhenoError(folder, "is a ROS bag: run_stems reads folders of images, and `phenocli stems BAG` "
-                                 "extracts a bag's images first (phenocli.stems.from_bags)")
+        raise PhenoError(folder, "is a ROS bag, and this reads folders of images: give the bag to `phenocli stems`, "
+                                 "which extracts its images first")
     if not folder.is_dir():
         if not folder.exists():
             raise PhenoError(folder, "bag does not exist" if folder.name.lower().endswith(BAG_SUFFIXES)
@@ -350,10 +352,16 @@ def claim_out(out: Path) -> None:
         atomic_write_json({"key": None, "files": {}}, out / STATE)
 
 
-def run_stems(input: Path, out: Path, methods: list[str], **settings) -> StemsResult:
-    """Recognise stems in every image of ``input``; see the module docstring for what is written.
-    ``settings`` are :func:`prepare_stems`'s."""
-    return run_prepared(prepare_stems(methods, **settings), input, out)
+def run_stems(input: Path, out: Path, methods: list[str], *, truth: Path | None = None, overlays: bool = False,
+              maskrcnn: Path | None = None, cascade: Path | None = None, score_threshold: float = 0.5,
+              dem_params=None, force: bool = False, progress: bool = False,
+              command: list[str] | None = None) -> StemsResult:
+    """Recognise stems in every image of ``input``; see the module docstring for what is written
+    and :func:`prepare_stems` for the settings."""
+    setup = prepare_stems(methods, truth=truth, overlays=overlays, maskrcnn=maskrcnn, cascade=cascade,
+                          score_threshold=score_threshold, dem_params=dem_params, force=force, progress=progress,
+                          command=command)
+    return run_prepared(setup, input, out)
 
 
 def run_prepared(setup: StemsSetup, input: Path, out: Path, source: dict | None = None,
