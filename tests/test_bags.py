@@ -949,3 +949,27 @@ def test_dry_run_on_a_folder_of_bags_checks_the_out(tmp_path):
     (tmp_path / "f").write_text("a file")
     r = CliRunner().invoke(app, ["count", str(drives), "--out", str(tmp_path / "f"), "--dry-run"])
     assert r.exit_code == 2 and "--out exists and is not a folder" in r.output, r.output
+
+
+def test_a_stray_frame_of_any_readable_extension_is_removed_with_the_unselected(tmp_path):
+    bag = write_stereo_bag(tmp_path / "d.bag", frames(4), cameras=cameras())
+    out = tmp_path / "out"
+    extract(bag, out, ExtractOptions())
+    for side in ("left", "right"):
+        shutil.copy(next((out / side).glob("*.png")), out / side / "1600000000_000000000.jpeg")
+    (out / "left" / "notes.txt").write_text("kept")
+    res = extract(bag, out, ExtractOptions(every=2))
+    assert res.frames == 2 and sorted(p.stem for p in (out / "left").glob("*.*") if p.suffix != ".txt") == \
+        sorted(p.stem for p in (out / "right").iterdir()) and len(list((out / "right").iterdir())) == 2
+    assert (out / "left" / "notes.txt").read_text() == "kept"
+
+
+def test_a_hand_edited_extract_json_is_not_trusted_rather_than_a_crash(tmp_path):
+    bag = write_stereo_bag(tmp_path / "d.bag", frames(2), cameras=cameras())
+    out = tmp_path / "out"
+    extract(bag, out, ExtractOptions())
+    prov = json.loads((out / "extract.json").read_text())
+    prov["options"] = None
+    (out / "extract.json").write_text(json.dumps(prov))
+    res = extract(bag, out, ExtractOptions())
+    assert res.frames == 2 and not any("not read again" in n for n in res.notes)

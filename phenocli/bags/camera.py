@@ -45,7 +45,7 @@ def _unchanged(out: Path, bag_path: Path, opts: ExtractOptions, topic: str | Non
         if len(present) != prov["result"]["frames"] or set(names) != present:
             return None
         return replayed(prov["result"], bag_path, out)
-    except (OSError, ValueError, KeyError, TypeError):
+    except (OSError, ValueError, KeyError, TypeError, AttributeError):   # a damaged or hand-edited record
         return None
 
 

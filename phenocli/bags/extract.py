@@ -33,6 +33,7 @@ from .. import __version__
 from ..atomic import atomic_write_bytes
 from ..calibration import write_ros_camera_info
 from ..errors import PhenoError
+from ..inputs import DISPARITY_EXTS, IMAGE_EXTS  # every extension the stages read as a frame
 from ..reports import atomic_write_csv, atomic_write_json, sha256_file
 from . import images as img_codec
 from . import positions as pos
@@ -40,7 +41,6 @@ from . import topics as tp
 from .reader import Bag
 
 PAIR_WINDOW_NS = 2_000_000_000      # an image waits this long (record time) for its partner
-IMAGE_EXTS = (".png", ".jpg", ".tif")  # what frames are written as
 
 
 @dataclass
@@ -133,7 +133,8 @@ def begin(bag_path, out, opts: ExtractOptions | None, log: Callable[[str], None]
                               f"is a {'camera' if mode == 'camera' else 'stereo'} one: use another --out")
     digests = prov.get("payload_sha1") if prov else None
     # a raw image's file is the message encoded in the format asked for: another format, another file
-    same_format = prov.get("options", {}).get("image_format", "png") == opts.image_format if prov else False
+    options = prov.get("options") if prov else None
+    same_format = isinstance(options, dict) and options.get("image_format", "png") == opts.image_format
     return opts, out, log or (lambda s: None), digests if isinstance(digests, dict) and same_format else {}
 
 
@@ -178,12 +179,12 @@ def unique_name(stamp_ns: int, log_ns: int, used: set[str], notes: list[str]) ->
     return name
 
 
-def write_if_changed(folder: Path, name: str, data: bytes, ext: str) -> bool:
+def write_if_changed(folder: Path, name: str, data: bytes, ext: str, others=IMAGE_EXTS) -> bool:
     """Write ``folder/NAME.ext`` unless it holds these bytes already (removing NAME's files of other
     extensions); True when written. A bag written again with other pixels under the same stamps,
     or another topic of the same camera clock, replaces what an earlier run wrote."""
     target = folder / f"{name}{ext}"
-    for other in IMAGE_EXTS:
+    for other in others:
         if other != ext and (folder / f"{name}{other}").exists():
             (folder / f"{name}{other}").unlink()
     if target.is_file() and target.stat().st_size == len(data) and target.read_bytes() == data:
@@ -462,15 +463,16 @@ def _check_owner(out: Path, bag_path: Path) -> None:
 
 
 def frame_files(folder: Path, exts=IMAGE_EXTS) -> list[Path]:
-    """The frame files of an extraction's folder: those of ``exts``, not hidden (a killed run's
-    temporary files) and nothing else a user keeps beside them (a labelling tool's classes.txt)."""
+    """The frame files of an extraction's folder: those of ``exts`` (what the stages would read as a
+    frame, any of them: a stray NAME.jpeg counts), not hidden (a killed run's temporary files), and
+    nothing else a user keeps beside them (a labelling tool's classes.txt)."""
     if not folder.is_dir():
         return []
     return [f for f in folder.iterdir() if f.is_file() and f.suffix.lower() in exts and not f.name.startswith(".")]
 
 
 def remove_unselected(out: Path, keep: set[str], folders=(("left", IMAGE_EXTS), ("right", IMAGE_EXTS),
-                                                           ("disparity", (".npy",)))) -> int:
+                                                           ("disparity", DISPARITY_EXTS))) -> int:
     """Delete the frame files a previous run wrote that this run's window and sampling do not
     select; returns how many frames of the first folder went."""
     n = 0
@@ -569,7 +571,7 @@ def extract(bag_path: Path | str, out: Path | str, opts: ExtractOptions | None =
                 except img_codec.ImageDecodeError as exc:
                     res.failures.append((name, f"{disp_t}: {exc}"))
                     return
-                write_if_changed(out / "disparity", name, _npy_bytes(d), ".npy")
+                write_if_changed(out / "disparity", name, _npy_bytes(d), ".npy", DISPARITY_EXTS)
             digests[rel] = dig
             res.disparities += 1
 
@@ -791,12 +793,12 @@ def _unchanged(out: Path, bag_path: Path, opts: ExtractOptions) -> ExtractResult
         table = out / ("frames.csv" if (out / "frames.csv").is_file() else "stamps.csv")
         names = pd.read_csv(table, dtype={"frame": str}, keep_default_na=False)["frame"] if table.is_file() else []
         present = {f.stem for f in frame_files(out / "left")} & {f.stem for f in frame_files(out / "right")}
-        disparities = len(frame_files(out / "disparity", (".npy",)))
+        disparities = len(frame_files(out / "disparity", DISPARITY_EXTS))
         # every frame still there (a deleted one is written again), frames.csv naming only those
         if len(present) != before["frames"] or not set(names) <= present or disparities != before["disparities"]:
             return None
         return replayed(before, bag_path, out)
-    except (OSError, ValueError, KeyError, TypeError):
+    except (OSError, ValueError, KeyError, TypeError, AttributeError):   # a damaged or hand-edited record
         return None
 
 
