@@ -930,10 +930,15 @@ def test_stereo_and_camera_extractions_do_not_share_an_out(tmp_path):
     assert r.exit_code == 2 and "holds a camera (--camera) extraction" in r.output, r.output
 
 
+def _extracted(tmp_path: Path, n: int) -> tuple[Path, Path]:
+    """(bag, OUT) of an n-frame stereo bag extracted once."""
+    bag = write_stereo_bag(tmp_path / "d.bag", frames(n), cameras=cameras())
+    extract(bag, tmp_path / "out", ExtractOptions())
+    return bag, tmp_path / "out"
+
+
 def test_a_leftover_temporary_file_does_not_stop_reuse(tmp_path):
-    bag = write_stereo_bag(tmp_path / "d.bag", frames(2), cameras=cameras())
-    out = tmp_path / "out"
-    extract(bag, out, ExtractOptions())
+    bag, out = _extracted(tmp_path, 2)
     (out / "left" / ".x.png.abc.tmp").write_bytes(b"half")        # a killed run's
     assert any("not read again" in n for n in extract(bag, out, ExtractOptions()).notes)
 
@@ -952,9 +957,7 @@ def test_dry_run_on_a_folder_of_bags_checks_the_out(tmp_path):
 
 
 def test_a_stray_frame_of_any_readable_extension_is_removed_with_the_unselected(tmp_path):
-    bag = write_stereo_bag(tmp_path / "d.bag", frames(4), cameras=cameras())
-    out = tmp_path / "out"
-    extract(bag, out, ExtractOptions())
+    bag, out = _extracted(tmp_path, 4)
     for side in ("left", "right"):
         shutil.copy(next((out / side).glob("*.png")), out / side / "1600000000_000000000.jpeg")
     (out / "left" / "notes.txt").write_text("kept")
@@ -965,9 +968,7 @@ def test_a_stray_frame_of_any_readable_extension_is_removed_with_the_unselected(
 
 
 def test_a_hand_edited_extract_json_is_not_trusted_rather_than_a_crash(tmp_path):
-    bag = write_stereo_bag(tmp_path / "d.bag", frames(2), cameras=cameras())
-    out = tmp_path / "out"
-    extract(bag, out, ExtractOptions())
+    bag, out = _extracted(tmp_path, 2)
     prov = json.loads((out / "extract.json").read_text())
     prov["options"] = None
     (out / "extract.json").write_text(json.dumps(prov))
