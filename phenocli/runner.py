@@ -28,8 +28,7 @@ from .imagefiles import bit_depth, read_raw, stored_size, to_bgr8
 from .inputs import Discovery, Frame, discover, read_frame_positions, read_plots
 from .pipeline import Pipeline
 from .reports import (RUN_STATE, atomic_write_csv, atomic_write_json, check_out_is_a_runs, provenance, read_stalks_csv,
-                      sha256_file, sha256_listing,
-                      typed_stalks)
+                      sha256_file, sha256_listing, typed_stalks)
 from .stages import count as count_stage
 from .stages import detect as detect_stage
 from .stages import disparity as disparity_stage
@@ -169,7 +168,6 @@ class Run:
             # frames skipped for a missing twin may be named too: they are already in failures.csv
             names = {f.name for f in self.disc.frames} | {s.name for s in self.disc.skipped}
             self.detections, info = read_detections(Path(opts.detections), names, opts.detections_label)
-            # the label chooses which of the file's boxes are stalks: part of what the outputs come from
             self.det_sha = sha256_file(Path(opts.detections))
             # a COCO file lists the images its tool looked at, with their sizes (None: a CSV)
             self.det_sizes = info.get(IMAGE_SIZES)

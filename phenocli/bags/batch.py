@@ -14,6 +14,7 @@ from pathlib import Path
 
 import pandas as pd
 
+from ..atomic import check_out_folder
 from ..errors import PhenoError
 from ..reports import atomic_write_csv, check_out_is_a_runs
 from .extract import ExtractOptions, ExtractResult, extract
@@ -71,7 +72,6 @@ def check_out(out: Path, single: bool, probe: bool = True) -> None:
     """PhenoError when ``out`` cannot take one bag's run (``single``) or a folder of bags' runs
     (:func:`check_batch_out`); ``probe``: also make sure it can be written (not for a dry run)."""
     if single:
-        from ..atomic import check_out_folder
         check_out_folder(out, probe=probe)
     else:
         check_batch_out(out, probe=probe)
@@ -84,15 +84,15 @@ def check_batch_out(out: Path, probe: bool = True) -> None:
     """PhenoError naming ``out`` when it cannot be a folder of bags' runs: a file, or a folder whose
     failures.csv a batch did not write (a batch replaces it, or removes it when nothing fails).
     ``probe``: also make sure the folder can be written (not for a dry run, which writes nothing)."""
-    from ..atomic import check_out_folder
     check_out_folder(out, probe=probe)
     f = Path(out) / "failures.csv"
     if f.is_file():
         try:
-            header = f.read_text(errors="replace").splitlines()[:1]
+            with open(f, errors="replace") as fh:
+                header = fh.readline().rstrip("\r\n")
         except OSError:
-            header = []
-        if header != [",".join(BATCH_FAILURES)]:
+            header = ""
+        if header != ",".join(BATCH_FAILURES):
             raise PhenoError(f, "is not the failures.csv of a folder of bags (source, stage, problem), and a "
                                 "run would replace it: give another --out")
 

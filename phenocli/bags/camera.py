@@ -11,7 +11,6 @@ is not read again, and OUT ends up holding exactly the images this run selects.
 
 from __future__ import annotations
 
-import json
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -23,28 +22,27 @@ from ..errors import PhenoError
 from ..reports import atomic_write_csv, atomic_write_json
 from . import images as img_codec
 from . import topics as tp
-from .extract import (IMAGE_EXTS, ExtractOptions, ExtractResult, begin, check_start, choose_topics, fingerprint,
-                      frame_files, has_file, header_stamp_ns, image_bytes, options_record, payload_digest,
-                      provenance, remove_unselected, replayed, start_writing, undecodable, unique_name,
-                      what_it_selects, write_failures, write_if_changed)
+from .extract import (IMAGE_EXTS, ExtractOptions, ExtractResult, begin, check_start, choose_topics, frame_files,
+                      has_file, header_stamp_ns, image_bytes, payload_digest, provenance, remove_unselected,
+                      replayed, same_source, start_writing, undecodable, unique_name, write_failures,
+                      write_if_changed)
 from .reader import Bag
 
 IMAGES = "images"
 
 
-def _unchanged(out: Path, bag_path: Path, opts: ExtractOptions, topic: str | None) -> ExtractResult | None:
-    """The last extraction's result when OUT holds it whole and neither the bag, the options, the
-    topic asked for nor phenocli have changed; None when the bag must be read again."""
+def _unchanged(out: Path, bag_path: Path, opts: ExtractOptions, topic: str | None, last: dict) -> ExtractResult | None:
+    """The last extraction's result (``last``: its extract.json) when OUT holds it whole and neither
+    the bag, the options, the topic asked for nor phenocli have changed; None when the bag must be
+    read again."""
     try:
-        prov = json.loads((out / "extract.json").read_text())
-        if (prov.get("fingerprint") != fingerprint(bag_path, opts) or prov.get("topic_asked", "-") != topic
-                or what_it_selects(prov["options"]) != what_it_selects(options_record(opts))):
+        if last.get("topic_asked", "-") != topic or not same_source(last, bag_path, opts):
             return None
         present = {f.stem for f in frame_files(out / IMAGES)}
         names = pd.read_csv(out / "stamps.csv", dtype={"frame": str}, keep_default_na=False)["frame"]
-        if len(present) != prov["result"]["frames"] or set(names) != present:
+        if len(present) != last["result"]["frames"] or set(names) != present:
             return None
-        return replayed(prov["result"], bag_path, out)
+        return replayed(last["result"], bag_path, out)
     except (OSError, ValueError, KeyError, TypeError, AttributeError):   # a damaged or hand-edited record
         return None
 
@@ -76,12 +74,12 @@ def extract_camera(bag_path: Path | str, out: Path | str, opts: ExtractOptions |
     extraction there, with what came before it kept (:attr:`ExtractResult.damage`).
     """
     t_start = time.time()
-    opts, out, log, before = begin(bag_path, out, opts, log, mode="camera")
-    again = _unchanged(out, Path(bag_path), opts, topic)
+    opts, out, log, last, before = begin(bag_path, out, opts, log, mode="camera")
+    again = _unchanged(out, Path(bag_path), opts, topic, last)
     if again is not None:
         log(f"extract: {again.frames} image(s) of {again.left_topic} in {out / IMAGES}")   # the notes say why
         return again
-    start_writing(out)
+    start_writing(out, last)
     with Bag(bag_path) as bag:
         info = bag.info
         camera = choose_topics(bag, lambda i: tp.choose_camera(i, topic, lambda t: first_image_is_colour(bag, t)))

@@ -19,6 +19,9 @@ streamed and paired within a bounded window, so memory does not grow with the ba
 
 from __future__ import annotations
 
+import hashlib
+import io
+import json
 import os
 import time
 from collections.abc import Callable
@@ -118,15 +121,16 @@ def header_stamp_ns(msg) -> int:
 
 
 def begin(bag_path, out, opts: ExtractOptions | None, log: Callable[[str], None] | None, mode: str = "stereo"):
-    """(options, OUT as a Path, log, the payload digests of the last extraction into OUT) for an
-    extraction of ``mode`` (``stereo`` or ``camera``), after the checks every one starts with:
-    PhenoError for bad options or an OUT holding another bag's frames or the other mode's."""
+    """(options, OUT as a Path, log, the last extraction's extract.json ({} for none), its payload
+    digests where they can be trusted) for an extraction of ``mode`` (``stereo`` or ``camera``),
+    after the checks every one starts with: PhenoError for bad options or an OUT holding another
+    bag's frames or the other mode's. extract.json is read here only, once."""
     opts = opts or ExtractOptions()
     if errs := opts.check():
         raise PhenoError(None, "; ".join(errs))
     out = Path(out)
-    _check_owner(out, Path(bag_path))
     prov = _last_extraction(out)
+    _check_owner(out, Path(bag_path), prov)
     had = prov.get("mode", "stereo") if prov else mode
     if had != mode:
         raise PhenoError(out, f"holds a {'camera (--camera)' if had == 'camera' else 'stereo'} extraction, and this "
@@ -135,11 +139,10 @@ def begin(bag_path, out, opts: ExtractOptions | None, log: Callable[[str], None]
     # a raw image's file is the message encoded in the format asked for: another format, another file
     options = prov.get("options") if prov else None
     same_format = isinstance(options, dict) and options.get("image_format", "png") == opts.image_format
-    return opts, out, log or (lambda s: None), digests if isinstance(digests, dict) and same_format else {}
+    return opts, out, log or (lambda s: None), prov, digests if isinstance(digests, dict) and same_format else {}
 
 
 def _last_extraction(out: Path) -> dict:
-    import json
     try:
         prov = json.loads((out / "extract.json").read_text())
     except (OSError, ValueError):
@@ -150,7 +153,6 @@ def _last_extraction(out: Path) -> dict:
 def payload_digest(m) -> str:
     """sha1 of a message as stored: equal digests mean the same image, so a rerun on a bag that
     changed elsewhere need not decode and re-encode it to know that its file is still right."""
-    import hashlib
     return hashlib.sha1(m.raw).hexdigest()
 
 
@@ -354,10 +356,8 @@ def _usable_camera_info(msg) -> str | None:
 def _is_rectified_topic(topic: str) -> bool:
     """image_rect, image_rect_color, image_rect_mono …: the driver has rectified these already;
     image_transport's subtopics (``image_rect_color/compressed``) are the image they are under."""
-    parts = [p for p in topic.lower().split("/") if p]
-    while len(parts) > 1 and parts[-1] in tp.TRANSPORTS:
-        parts.pop()
-    return bool(parts) and "rect" in parts[-1]
+    parts = tp.image_parts(topic)
+    return bool(parts) and "rect" in parts[-1].lower()
 
 
 def _write_calibration(bag: Bag, infos: dict, opts: ExtractOptions, out: Path, res: ExtractResult) -> None:
@@ -448,15 +448,12 @@ def image_bytes(msg, msgtype: str, image_format: str, colour: bool = False) -> t
     return buf.tobytes(), "." + image_format
 
 
-def _check_owner(out: Path, bag_path: Path) -> None:
-    """Refuse an OUT that holds another bag's frames: mixing two drives would corrupt the counts."""
-    prov = out / "extract.json"
-    if not prov.is_file():
-        return
+def _check_owner(out: Path, bag_path: Path, last: dict) -> None:
+    """Refuse an OUT whose last extraction (``last``, its extract.json) was of another bag: mixing
+    two drives would corrupt the counts."""
     try:
-        import json
-        before = json.loads(prov.read_text())["bag"]["path"]
-    except (ValueError, KeyError, TypeError):
+        before = last["bag"]["path"]
+    except (KeyError, TypeError):
         return
     if before != str(Path(bag_path).resolve()):
         raise PhenoError(out, f"holds frames extracted from another bag ({before}); use another --out")
@@ -492,13 +489,13 @@ def write_failures(out: Path, failures: list[tuple[str, str]]) -> None:
         os.remove(out / "failures.csv")
 
 
-def start_writing(out: Path) -> None:
-    """Before an extraction writes its first file into ``out``: the last one's record loses what
-    vouches for the files (its result, digests and fingerprint), so a run killed half-way leaves
-    nothing that a rerun would trust; the bag and the mode stay for the ownership checks."""
-    prov = _last_extraction(out)
-    if prov:
-        atomic_write_json({k: v for k, v in prov.items() if k not in ("result", "payload_sha1", "fingerprint")},
+def start_writing(out: Path, last: dict) -> None:
+    """Before an extraction writes its first file into ``out``: the last one's record (``last``)
+    loses what vouches for the files (its result, digests and fingerprint), so a run killed
+    half-way leaves nothing that a rerun would trust; the bag and the mode stay for the ownership
+    checks."""
+    if last:
+        atomic_write_json({k: v for k, v in last.items() if k not in ("result", "payload_sha1", "fingerprint")},
                           out / "extract.json")
 
 
@@ -519,12 +516,12 @@ def extract(bag_path: Path | str, out: Path | str, opts: ExtractOptions | None =
     frames this run selects.
     """
     t_start = time.time()
-    opts, out, log, before = begin(bag_path, out, opts, log)
-    again = _unchanged(out, Path(bag_path), opts)
+    opts, out, log, last, before = begin(bag_path, out, opts, log)
+    again = _unchanged(out, Path(bag_path), opts, last)
     if again is not None:
         log(f"extract: {again.frames} frame(s) in {out}")     # its notes say why the bag was not read
         return again
-    start_writing(out)
+    start_writing(out, last)
     with Bag(bag_path) as bag:
         info = bag.info
         left_t, right_t = choose_topics(bag, lambda i: tp.choose_stereo(i, opts.left, opts.right))
@@ -707,7 +704,6 @@ def plots_beside(bag: Path) -> Path | None:
 
 
 def _npy_bytes(array: np.ndarray) -> bytes:
-    import io
     buf = io.BytesIO()
     np.save(buf, array.astype(np.float32))
     return buf.getvalue()
@@ -774,20 +770,25 @@ def what_it_selects(options: dict) -> dict:
     return {k: v for k, v in options.items() if k != "progress"}
 
 
-def _unchanged(out: Path, bag_path: Path, opts: ExtractOptions) -> ExtractResult | None:
-    """The last extraction's result when OUT holds it whole and nothing it read has changed (the bag,
-    the options, --calib, the plots table, phenocli); None when the bag must be read again.
+def same_source(last: dict, bag_path: Path, opts: ExtractOptions) -> bool:
+    """Whether the last extraction (``last``, its extract.json) read what this one would: the same
+    bag files, --calib files, plots table and phenocli (:func:`fingerprint`) and options."""
+    return (last.get("fingerprint") == fingerprint(bag_path, opts)
+            and what_it_selects(last["options"]) == what_it_selects(options_record(opts)))
+
+
+def _unchanged(out: Path, bag_path: Path, opts: ExtractOptions, last: dict) -> ExtractResult | None:
+    """The last extraction's result (``last``: its extract.json) when OUT holds it whole and
+    nothing it read has changed (the bag, the options, --calib, the plots table, phenocli); None
+    when the bag must be read again.
 
     A cron job reruns on the same drive every night: re-reading gigabytes to write nothing new is
     the slow part of such a rerun."""
-    import json
     try:
-        prov = json.loads((out / "extract.json").read_text())
-        before = prov["result"]
-        same = (prov.get("fingerprint") == fingerprint(bag_path, opts)
-                and what_it_selects(prov["options"]) == what_it_selects(options_record(opts))
+        before = last["result"]
+        same = (same_source(last, bag_path, opts)
                 and all((out / "calibration" / n).is_file() and sha256_file(out / "calibration" / n) == h
-                        for n, h in prov["calibration_sha256"].items()))
+                        for n, h in last["calibration_sha256"].items()))
         if not same:
             return None
         table = out / ("frames.csv" if (out / "frames.csv").is_file() else "stamps.csv")

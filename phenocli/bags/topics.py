@@ -153,14 +153,19 @@ def choose_camera(info: BagInfo, topic: str | None = None,
     return next(iter(cameras.values()))
 
 
+def image_parts(topic: str) -> list[str]:
+    """A topic's parts without image_transport's subtopics (``image_rect_color/compressed`` is the
+    image it is under)."""
+    parts = [p for p in topic.split("/") if p]
+    while len(parts) > 1 and parts[-1].lower() in TRANSPORTS:
+        parts.pop()
+    return parts
 
 
 def camera_of(topic: str) -> str:
     """The camera a topic belongs to: its namespace without the image_transport suffix and the
     image leaf (``/top/color/image_raw/compressed`` and ``/top/color/image_rect_color`` are ``/top/color``)."""
-    parts = [p for p in topic.split("/") if p]
-    if parts and parts[-1].lower() in TRANSPORTS:
-        parts = parts[:-1]
+    parts = image_parts(topic)
     if parts and parts[-1].lower().startswith("image"):
         parts = parts[:-1]
     return "/" + "/".join(parts)
