@@ -10,6 +10,7 @@ from phenocli.bags.positions import (
     PositionError,
     Track,
     along_track,
+    choose_clock,
     net_displacement_m,
     path_length_m,
     positions_at,
@@ -300,3 +301,39 @@ def test_husky_gnss_and_wheel_odometry_agree_on_distance():
           f"{chords[:, 1].sum():.2f} m, median GNSS/odometry {ratio:.4f}")
     # Measured 0.988: within the same few-percent slip allowance.
     assert ratio == pytest.approx(1.0, abs=0.03)
+
+
+# ------------------------------------------------------------------------------- the position clock
+
+def _odometry_at(stamps_ns):
+    return track_from_odometry(stamps_ns, 0.1 * np.arange(len(stamps_ns)), np.zeros(len(stamps_ns)))
+
+
+def test_the_header_clock_is_kept_while_it_places_as_many_images():
+    t = T0 + np.arange(10) * NS
+    clock, why = choose_clock(_odometry_at(t), _odometry_at(t + 50_000_000), t[2:8], t[2:8] + 80_000_000)
+    assert (clock, why) == ("header", None)
+
+
+@pytest.mark.parametrize("header", ["zero", "frozen inside the track", "since power-on"])
+def test_a_camera_clock_that_places_fewer_images_gives_way_to_the_record_clock(header):
+    t = T0 + np.arange(10) * NS
+    images_rec = t[1:9] + 20_000_000
+    images_hdr = {"zero": np.zeros(8, np.int64), "frozen inside the track": np.full(8, t[4]),
+                  "since power-on": np.arange(8) * NS}[header]
+    clock, why = choose_clock(_odometry_at(t), _odometry_at(t), images_hdr, images_rec)
+    assert clock == "record" and why.endswith("which place 8")
+    assert ("repeat (1 distinct among 8 images)" in why) == (header != "since power-on")
+
+
+def test_a_track_with_one_header_stamp_gives_way_to_the_record_clock():
+    t = T0 + np.arange(10) * NS
+    clock, _ = choose_clock(_odometry_at(np.zeros(10, np.int64)), _odometry_at(t), t[2:8], t[2:8])
+    assert clock == "record"
+
+
+def test_with_neither_clock_placing_more_the_header_clock_stays():
+    t = T0 + np.arange(10) * NS
+    far = t + 3600 * NS
+    assert choose_clock(_odometry_at(t), _odometry_at(t), far, far + 1) == ("header", None)
+    assert choose_clock(_odometry_at(t), None, np.zeros(5, np.int64), t[:5]) == ("header", None)

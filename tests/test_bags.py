@@ -556,6 +556,44 @@ def test_frames_past_the_track_get_no_position(tmp_path):
     assert not table["stationary"].any() and "outside the odometry track" in " ".join(res.notes)
 
 
+@pytest.mark.parametrize("camera_clock", ["never ran", "from power-on"])
+def test_a_camera_clock_of_its_own_gives_positions_at_the_record_times(tmp_path, camera_clock):
+    # The recorder stamps images and odometry alike; the camera's headers are 0 or seconds since power-on.
+    fr = frames(6)
+    for i, f in enumerate(fr):
+        f.header_ns = 0 if camera_clock == "never ran" else 3_000_000_000 + i * 500_000_000
+    odo = [(f.stamp_ns, 0.25 * i, 0.0) for i, f in enumerate(fr)]
+    p = write_stereo_bag(tmp_path / "a.bag", fr, cameras=cameras(), odometry=odo, right_delay_ns=2_000_000)
+    res = extract(p, tmp_path / "out", ExtractOptions())
+    assert (res.frames, res.position_clock) == (6, "record")
+    assert "positions are read at the bag's record times" in " ".join(res.notes)
+    table = pd.read_csv(tmp_path / "out" / "frames.csv")
+    np.testing.assert_allclose(table["position_m"], 0.25 * np.arange(6), atol=1e-6)
+    assert not table["stationary"].any()
+    for name, f in zip(table["frame"], fr):          # in the order recorded, each with its own pixels
+        assert np.array_equal(read_png(tmp_path / "out" / "left" / f"{name}.png"), f.left)
+    assert json.loads((tmp_path / "out" / "extract.json").read_text())["result"]["position_clock"] == "record"
+    # --min-travel-m reads the same clock: 0.4 m keeps the frames at 0, 0.5 and 1.0 m
+    thin = extract(p, tmp_path / "thin", ExtractOptions(min_travel_m=0.4))
+    assert thin.frames == 3
+    np.testing.assert_allclose(pd.read_csv(tmp_path / "thin" / "frames.csv")["position_m"], [0.0, 0.5, 1.0], atol=1e-6)
+
+
+def test_header_stamps_stay_the_clock_when_both_clocks_place_every_frame(tmp_path):
+    # Images logged 0.2 s after they were taken (transport latency): the header says when, and the
+    # robot, at 0.5 m/s, was 0.1 m short of where it was at the record time.
+    fr = frames(6)
+    for f in fr:
+        f.header_ns = f.stamp_ns - 200_000_000
+    odo = [(f.stamp_ns, 0.25 * i, 0.0) for i, f in enumerate(fr)]
+    p = write_stereo_bag(tmp_path / "a.bag", fr, cameras=cameras(), odometry=odo)
+    res = extract(p, tmp_path / "out", ExtractOptions())
+    assert res.position_clock == "header" and "record times" not in " ".join(res.notes)
+    table = pd.read_csv(tmp_path / "out" / "frames.csv")
+    assert table["frame"].tolist() == [frame_name(f.header_ns) for f in fr]
+    np.testing.assert_allclose(table["position_m"], 0.25 * np.arange(6) - 0.1, atol=1e-6)
+
+
 def test_repeated_stamps_do_not_merge_frames(tmp_path):
     fr = frames(3)
     items = [(f"/cam/{s}/image_raw", "image", getattr(f, s), T0) for f in fr for s in ("left", "right")]

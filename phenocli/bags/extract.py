@@ -44,6 +44,7 @@ from . import topics as tp
 from .reader import Bag
 
 PAIR_WINDOW_NS = 2_000_000_000      # an image waits this long (record time) for its partner
+PEEK_IMAGES = 20                    # images whose stamps choose the clock positions are read on
 
 
 @dataclass
@@ -100,6 +101,7 @@ class ExtractResult:
     disparities: int = 0
     stationary: int = 0
     position_source: str = "none"
+    position_clock: str = "none"        # "header" or "record": the clock positions were read on
     calibration: str = "none"
     failures: list[tuple[str, str]] = field(default_factory=list)
     notes: list[str] = field(default_factory=list)
@@ -268,10 +270,11 @@ def _camera_infos(bag: Bag, topics: dict[str, str | None], notes: list[str] | No
 
 
 def _read_track(bag: Bag, source: str, topic: str, base_frame: str | None, notes: list[str] | None = None):
-    """The Track of one position topic, built from compact arrays as messages are decoded (memory:
-    a few numbers per message, not the messages). A message that does not decode is skipped, and its
-    topic added to ``notes`` (once per message)."""
-    stamps, a, b, c = [], [], [], []
+    """(the Track of one position topic at its header stamps, the same at its record times), built
+    from compact arrays as messages are decoded (memory: a few numbers per message, not the
+    messages). A message that does not decode is skipped, and its topic added to ``notes`` (once per
+    message)."""
+    stamps, logs, a, b, c = [], [], [], [], []
     tfs = []
     frame = (base_frame or "").lstrip("/")
     # the edges that can make the robot's path: to the given frame or a usual base (odom ->
@@ -286,11 +289,13 @@ def _read_track(bag: Bag, source: str, topic: str, base_frame: str | None, notes
             continue
         if source == "navsat":
             stamps.append(header_stamp_ns(msg))
+            logs.append(m.log_ns)
             a.append(msg.latitude)
             b.append(msg.longitude)
             c.append(msg.status.status)
         elif source == "odometry":
             stamps.append(header_stamp_ns(msg))
+            logs.append(m.log_ns)
             a.append(msg.pose.pose.position.x)
             b.append(msg.pose.pose.position.y)
         else:
@@ -298,17 +303,18 @@ def _read_track(bag: Bag, source: str, topic: str, base_frame: str | None, notes
                 child, parent = t.child_frame_id.lstrip("/"), t.header.frame_id.lstrip("/")
                 if child in children or (child in TF_PARENTS and parent in TF_PARENTS):
                     tr, q = t.transform.translation, t.transform.rotation
-                    tfs.append((header_stamp_ns(t), parent, child, tr.x, tr.y, tr.z, q.x, q.y, q.z, q.w))
+                    tfs.append((header_stamp_ns(t), m.log_ns, parent, child, tr.x, tr.y, tr.z, q.x, q.y, q.z, q.w))
     if source == "navsat":
-        return pos.track_from_navsat(np.array(stamps, np.int64), a, b, c)
+        return tuple(pos.track_from_navsat(np.array(t, np.int64), a, b, c) for t in (stamps, logs))
     if source == "odometry":
-        return pos.track_from_odometry(np.array(stamps, np.int64), a, b)
-    return pos.track_from_tf(tfs, child=base_frame)
+        return tuple(pos.track_from_odometry(np.array(t, np.int64), a, b) for t in (stamps, logs))
+    return tuple(pos.track_from_tf([(tf[k], *tf[2:]) for tf in tfs], child=base_frame) for k in (0, 1))
 
 
 def _track(bag: Bag, opts: ExtractOptions, res: ExtractResult):
-    """The robot's Track and its source, or (None, 'none'): the first source the bag has (auto) that
-    gives two usable samples, each read only when the ones before it failed."""
+    """The robot's Tracks (at header stamps, at record times) and their source, or (None, 'none'):
+    the first source the bag has (auto) that gives two usable samples, each read only when the ones
+    before it failed."""
     info = bag.info
     topics = {"navsat": tp.first_of(info, tp.NAVSAT), "odometry": tp.first_of(info, tp.ODOMETRY),
               "tf": "/tf" if info.topics.get("/tf") and info.topics["/tf"].count != 0
@@ -319,7 +325,7 @@ def _track(bag: Bag, opts: ExtractOptions, res: ExtractResult):
             continue
         bad: list[str] = []
         try:
-            track = _read_track(bag, source, topics[source], opts.base_frame, bad)
+            tracks = _read_track(bag, source, topics[source], opts.base_frame, bad)
         except pos.PositionError as exc:
             res.notes.append(f"{source}: {exc}")
             continue
@@ -329,14 +335,30 @@ def _track(bag: Bag, opts: ExtractOptions, res: ExtractResult):
                                  "and were skipped")
             if bag.damage:      # an indexed bag's pass over one topic can meet damage the image pass skips
                 res.notes.append(f"{source}: reading {topics[source]} stopped, {bag.damage}: positions after it are missing")
-        if len(track.stamps_ns) >= 2:
-            return track, source
+        if len(tracks[0].stamps_ns) >= 2:
+            return tracks, source
         res.notes.append(f"{source}: fewer than two usable samples")
     if opts.position != "auto":
         why = [n for n in res.notes if n.startswith(f"{opts.position}: ")]
         raise PhenoError(bag.path, f"--position {opts.position}: the bag has no usable {opts.position} data"
                          + (f" ({why[-1][len(opts.position) + 2:]})" if why else ""))
     return None, "none"
+
+
+def _image_times(bag: Bag, topic: str, lo: int | None, hi: int | None) -> tuple[np.ndarray, np.ndarray]:
+    """(header stamps, record times), int64 ns, of the first PEEK_IMAGES images of ``topic`` in the
+    window that decode: enough to tell a camera clock that never ran from one that did."""
+    header, record = [], []
+    for m in bag.messages([topic], lo, hi):
+        try:
+            msg = bag.decode(m)
+        except PhenoError:
+            continue
+        header.append(header_stamp_ns(msg))
+        record.append(m.log_ns)
+        if len(header) >= PEEK_IMAGES:
+            break
+    return np.array(header, np.int64), np.array(record, np.int64)
 
 
 def _usable_camera_info(msg) -> str | None:
@@ -530,8 +552,8 @@ def extract(bag_path: Path | str, out: Path | str, opts: ExtractOptions | None =
         res.notes += [n for n in info.notes if not n.startswith("damaged")]   # damage is reported once, below
         infos = _camera_infos(bag, {"left": tp.camera_info_for(info, left_t),
                                     "right": tp.camera_info_for(info, right_t)}, res.notes)
-        track, res.position_source = _track(bag, opts, res) if opts.position != "none" else (None, "none")
-        if opts.min_travel_m > 0 and track is None:
+        tracks, res.position_source = _track(bag, opts, res) if opts.position != "none" else (None, "none")
+        if opts.min_travel_m > 0 and tracks is None:
             res.notes.append("--min-travel-m ignored: the bag has no positions")
         out.mkdir(parents=True, exist_ok=True)
         _write_calibration(bag, infos, opts, out, res)
@@ -539,12 +561,18 @@ def extract(bag_path: Path | str, out: Path | str, opts: ExtractOptions | None =
         t0 = info.start_ns or 0
         lo = None if opts.start_s is None else t0 + int(opts.start_s * 1e9)
         hi = None if opts.end_s is None else t0 + int(opts.end_s * 1e9)
+        track = None
+        if tracks is not None:
+            res.position_clock, why = pos.choose_clock(*tracks, *_image_times(bag, left_t, lo, hi))
+            track = tracks[pos.CLOCKS.index(res.position_clock)]
+            if why:
+                res.notes.append(why)
         disp_t = tp.first_of(info, tp.DISPARITY)
         tol = int(opts.tolerance_s * 1e9)
         pending = {left_t: {}, right_t: {}}              # stamp -> [(log_ns, (msgtype, decoded))], at most PAIR_WINDOW_NS old
         pending_disp: dict[int, tuple[int, object]] = {}  # stamp -> (log_ns, decoded DisparityImage)
         recent: dict[int, tuple[int, str]] = {}          # stamp of frames kept -> (log_ns, name), for late disparity
-        kept: list[tuple[str, int]] = []                 # (frame, stamp) of frames in the output
+        kept: list[tuple[str, int, int]] = []            # (frame, stamp, time on the position clock) of frames in the output
         used_names: set[str] = set()
         last_kept_pos = None
         pair_index = 0
@@ -593,11 +621,12 @@ def extract(bag_path: Path | str, out: Path | str, opts: ExtractOptions | None =
             pair_index += 1
             res.pairs += 1
             name = unique_name(stamp, left_log_ns, used_names, res.notes)
+            at = left_log_ns if res.position_clock == "record" else stamp
             if (pair_index - 1) % opts.every:
                 res.sampled_out += 1
                 return
             if opts.min_travel_m > 0 and track is not None:
-                p = float(pos.positions_at(track, np.array([stamp]))[0])
+                p = float(pos.positions_at(track, np.array([at]))[0])
                 if np.isfinite(p):
                     if last_kept_pos is not None and abs(p - last_kept_pos) < opts.min_travel_m:
                         res.sampled_out += 1
@@ -625,7 +654,7 @@ def extract(bag_path: Path | str, out: Path | str, opts: ExtractOptions | None =
                 else:
                     res.existing += 1
             digests[f"left/{name}"], digests[f"right/{name}"] = lmsg[2], rmsg[2]
-            kept.append((name, stamp))
+            kept.append((name, stamp, at))
             if disp_t:
                 d = nearest(pending_disp, stamp)
                 if d is not None:
@@ -678,7 +707,7 @@ def extract(bag_path: Path | str, out: Path | str, opts: ExtractOptions | None =
         if res.damage:      # the same damage met by an earlier pass is reported once, as the damage
             res.notes = [n for n in res.notes if res.damage not in n]
 
-    removed = remove_unselected(out, {name for name, _ in kept})
+    removed = remove_unselected(out, {name for name, *_ in kept})
     if removed:
         res.notes.append(f"removed {removed} frame(s) an earlier run wrote that this window and sampling leave out")
     _write_tables(out, res, kept, track)
@@ -690,7 +719,8 @@ def extract(bag_path: Path | str, out: Path | str, opts: ExtractOptions | None =
                       out / "extract.json")
     log(f"extract: {res.frames} frame(s) in {out} ({res.written} new or changed, {res.existing} already there) from "
         f"{res.pairs} pair(s); unmatched left {res.unmatched_left}, right {res.unmatched_right}; "
-        f"positions: {res.position_source}; calibration: {res.calibration}")
+        f"positions: {res.position_source}" + (" at record times" if res.position_clock == "record" else "")
+        + f"; calibration: {res.calibration}")
     return res
 
 
@@ -709,14 +739,16 @@ def _npy_bytes(array: np.ndarray) -> bytes:
     return buf.getvalue()
 
 
-def _write_tables(out: Path, res: ExtractResult, kept: list[tuple[str, int]], track) -> None:
-    kept = sorted(set(kept), key=lambda x: x[1])
-    table = pd.DataFrame({"frame": [k for k, _ in kept], "stamp_ns": np.array([s for _, s in kept], np.int64)})
+def _write_tables(out: Path, res: ExtractResult, kept: list[tuple[str, int, int]], track) -> None:
+    """frames.csv (with positions read on ``track``'s clock, the third item of each ``kept``) or, with
+    no track, stamps.csv; and failures.csv."""
+    kept = sorted(set(kept), key=lambda x: (x[2], x[1]))
+    table = pd.DataFrame({"frame": [k[0] for k in kept], "stamp_ns": np.array([k[1] for k in kept], np.int64)})
     for stale in ("frames.csv", "stamps.csv"):
         if (out / stale).exists():
             os.remove(out / stale)
     if track is not None and len(kept):
-        stamps = table["stamp_ns"].to_numpy()
+        stamps = np.array([k[2] for k in kept], np.int64)
         p = pos.positions_at(track, stamps)
         # beyond the track's ends by more than one sample interval the robot may have moved on:
         # no position rather than a held one

@@ -24,6 +24,7 @@ __all__ = [
     "PositionError",
     "Track",
     "along_track",
+    "choose_clock",
     "net_displacement_m",
     "path_length_m",
     "positions_at",
@@ -34,6 +35,7 @@ __all__ = [
 ]
 
 SOURCES = ("navsatfix", "odometry", "tf")
+CLOCKS = ("header", "record")       # the messages' header stamps, or the times the recorder logged them
 CHILD_FRAMES = ("base_link", "base_footprint", "base")
 PARENT_FRAMES = ("odom", "map", "world")
 
@@ -353,3 +355,32 @@ def stationary(positions_m, stamps_ns, min_speed_m_s: float = 0.02) -> np.ndarra
         speed = np.abs(p[nxt] - p[prev]) / dt
     result[valid] = (dt > 0) & (speed < min_speed_m_s)
     return result
+
+
+def choose_clock(header_track: Track | None, record_track: Track | None, header_ns, record_ns) -> tuple[str, str | None]:
+    """(``"header"`` or ``"record"``, why): the clock to read the camera's positions on, with its track.
+
+    ``header_track`` is the robot's path at its messages' header stamps and ``record_track`` the same
+    path at the times the bag recorder logged them; ``header_ns`` and ``record_ns`` are the same
+    camera images' header stamps and record times (int64 ns). Header stamps are when an image was
+    taken, so they are used unless the record clock places more distinct images on its track: a
+    camera clock that never ran (every stamp 0, or one frozen value) or that counts from power-on
+    puts its images off the path, while the recorder stamped images and positions alike. ``why`` is
+    None for ``"header"``, else a sentence saying what was wrong with the header stamps.
+    """
+    header_ns, record_ns = _stamps(header_ns), _stamps(record_ns)
+
+    def placed(track: Track | None, t: np.ndarray) -> int:
+        if track is None or len(np.unique(track.stamps_ns)) < 2:
+            return 0
+        t = np.unique(t)
+        return int(np.isfinite(positions_at(track, t)).sum())
+
+    on_header, on_record = placed(header_track, header_ns), placed(record_track, record_ns)
+    if on_record <= on_header:
+        return "header", None
+    n, distinct = len(header_ns), len(np.unique(header_ns))
+    wrong = (f"repeat ({distinct} distinct among {n} images)" if distinct < n
+             else f"place {on_header} of {n} images on the track's header times")
+    return "record", (f"the camera's header stamps {wrong}: positions are read at the bag's record times "
+                      f"instead, which place {on_record}")

@@ -24,11 +24,15 @@ R_EARTH = 6_378_137.0
 
 @dataclass
 class StereoFrame:
-    """One stereo pair to write: header stamp (ns) and the images (BGR uint8, grey, or encoded bytes)."""
+    """One stereo pair to write: header stamp (ns) and the images (BGR uint8, grey, or encoded bytes).
+
+    ``header_ns``, where given, is the images' header stamp instead and ``stamp_ns`` only their record
+    time: a camera whose own clock never ran, or counts from power-on."""
 
     stamp_ns: int
     left: np.ndarray | bytes
     right: np.ndarray | bytes
+    header_ns: int | None = None
 
 
 def _mosaic(bgr: np.ndarray, pattern: str) -> np.ndarray:
@@ -195,9 +199,10 @@ def write_stereo_bag(path: Path | str, frames: Iterable[StereoFrame], *, storage
                 out.write(base[0] + "/camera_info", camera_info_message(out, cameras[0], f.stamp_ns, "left"), f.stamp_ns)
                 out.write(base[1] + "/camera_info", camera_info_message(out, cameras[1], f.stamp_ns, "right"), f.stamp_ns)
                 wrote_info = True
-            out.write(left_topic, image_message(out, f.left, encoding, f.stamp_ns, "left"), f.stamp_ns)
+            header = f.stamp_ns if f.header_ns is None else f.header_ns
+            out.write(left_topic, image_message(out, f.left, encoding, header, "left"), f.stamp_ns)
             t_right = f.stamp_ns + right_delay_ns
-            out.write(right_topic, image_message(out, f.right, encoding, t_right, "right"), t_right)
+            out.write(right_topic, image_message(out, f.right, encoding, header + right_delay_ns, "right"), t_right)
         motion_until(1 << 63)
     finally:
         out.close()
