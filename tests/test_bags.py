@@ -556,42 +556,87 @@ def test_frames_past_the_track_get_no_position(tmp_path):
     assert not table["stationary"].any() and "outside the odometry track" in " ".join(res.notes)
 
 
-@pytest.mark.parametrize("camera_clock", ["never ran", "from power-on"])
+@pytest.mark.parametrize("camera_clock", ["never ran", "from power-on", "30 s behind"])
 def test_a_camera_clock_of_its_own_gives_positions_at_the_record_times(tmp_path, camera_clock):
-    # The recorder stamps images and odometry alike; the camera's headers are 0 or seconds since power-on.
-    fr = frames(6)
+    # The recorder stamps images and odometry alike; the camera's headers are 0, seconds since
+    # power-on, or a computer's clock 30 s behind the robot's.
+    fr = frames(12)
     for i, f in enumerate(fr):
-        f.header_ns = 0 if camera_clock == "never ran" else 3_000_000_000 + i * 500_000_000
+        f.header_ns = {"never ran": 0, "from power-on": 3_000_000_000 + i * 500_000_000,
+                       "30 s behind": f.stamp_ns - 30_000_000_000}[camera_clock]
     odo = [(f.stamp_ns, 0.25 * i, 0.0) for i, f in enumerate(fr)]
     p = write_stereo_bag(tmp_path / "a.bag", fr, cameras=cameras(), odometry=odo, right_delay_ns=2_000_000)
     res = extract(p, tmp_path / "out", ExtractOptions())
-    assert (res.frames, res.position_clock) == (6, "record")
+    assert (res.frames, res.position_clock) == (12, "record")
     assert "positions are read at the bag's record times" in " ".join(res.notes)
     table = pd.read_csv(tmp_path / "out" / "frames.csv")
-    np.testing.assert_allclose(table["position_m"], 0.25 * np.arange(6), atol=1e-6)
+    np.testing.assert_allclose(table["position_m"], 0.25 * np.arange(12), atol=1e-6)
     assert not table["stationary"].any()
     for name, f in zip(table["frame"], fr):          # in the order recorded, each with its own pixels
         assert np.array_equal(read_png(tmp_path / "out" / "left" / f"{name}.png"), f.left)
     assert json.loads((tmp_path / "out" / "extract.json").read_text())["result"]["position_clock"] == "record"
-    # --min-travel-m reads the same clock: 0.4 m keeps the frames at 0, 0.5 and 1.0 m
+    # --min-travel-m reads the same clock: 0.4 m keeps every other frame
     thin = extract(p, tmp_path / "thin", ExtractOptions(min_travel_m=0.4))
-    assert thin.frames == 3
-    np.testing.assert_allclose(pd.read_csv(tmp_path / "thin" / "frames.csv")["position_m"], [0.0, 0.5, 1.0], atol=1e-6)
+    assert thin.frames == 6
+    np.testing.assert_allclose(pd.read_csv(tmp_path / "thin" / "frames.csv")["position_m"], 0.5 * np.arange(6),
+                               atol=1e-6)
+    # a window late in the bag reads the same clock, so its frames keep their positions
+    late = extract(p, tmp_path / "late", ExtractOptions(start_s=3.9))
+    assert (late.frames, late.position_clock) == (4, "record")
+    np.testing.assert_allclose(pd.read_csv(tmp_path / "late" / "frames.csv")["position_m"], 0.25 * np.arange(8, 12),
+                               atol=1e-6)
 
 
-def test_header_stamps_stay_the_clock_when_both_clocks_place_every_frame(tmp_path):
-    # Images logged 0.2 s after they were taken (transport latency): the header says when, and the
-    # robot, at 0.5 m/s, was 0.1 m short of where it was at the record time.
+def test_a_camera_clock_that_never_ran_with_a_track_that_starts_late(tmp_path):
+    fr = frames(40, period_ns=100_000_000)
+    for f in fr:
+        f.header_ns = 0
+    odo = [(f.stamp_ns, 0.05 * i, 0.0) for i, f in enumerate(fr) if i >= 30]   # odometry from 3 s in
+    p = write_stereo_bag(tmp_path / "a.bag", fr, cameras=cameras(), odometry=odo)
+    res = extract(p, tmp_path / "out", ExtractOptions())
+    assert res.position_clock == "record"
+    table = pd.read_csv(tmp_path / "out" / "frames.csv")
+    np.testing.assert_allclose(table["position_m"], 0.05 * np.arange(29, 40) - 1.5, atol=1e-6)  # one interval's grace
+
+
+def test_an_extraction_by_an_earlier_extractor_is_read_again_not_replayed(tmp_path):
+    # Made before positions could be read at record times: its frames.csv is empty for this bag.
     fr = frames(6)
     for f in fr:
+        f.header_ns = 0
+    p = write_stereo_bag(tmp_path / "a.bag", fr, cameras=cameras(),
+                         odometry=[(f.stamp_ns, 0.25 * i, 0.0) for i, f in enumerate(fr)])
+    extract(p, tmp_path / "out", ExtractOptions())
+    record = tmp_path / "out" / "extract.json"
+    old = json.loads(record.read_text())
+    del old["fingerprint"]["extraction"]
+    old["result"]["position_clock"] = "none"
+    record.write_text(json.dumps(old))
+    pd.DataFrame({"frame": [], "stamp_ns": [], "position_m": [], "stationary": []}).to_csv(
+        tmp_path / "out" / "frames.csv", index=False)
+    again = extract(p, tmp_path / "out", ExtractOptions())
+    assert "unchanged since the last extraction" not in " ".join(again.notes)
+    assert again.position_clock == "record" and len(pd.read_csv(tmp_path / "out" / "frames.csv")) == 6
+    assert "unchanged since the last extraction" in " ".join(extract(p, tmp_path / "out", ExtractOptions()).notes)
+
+
+@pytest.mark.parametrize("track_from_frame", [0, 7])
+def test_header_stamps_stay_the_clock_through_transport_latency(tmp_path, track_from_frame):
+    # Images logged 0.2 s after they were taken: the header says when, and the robot, at 0.5 m/s, was
+    # 0.1 m short of where it was at the record time. A track that starts late changes nothing.
+    fr = frames(12)
+    for f in fr:
         f.header_ns = f.stamp_ns - 200_000_000
-    odo = [(f.stamp_ns, 0.25 * i, 0.0) for i, f in enumerate(fr)]
+    fr[5].header_ns = fr[4].header_ns                     # and a driver that sent one stamp twice
+    odo = [(f.stamp_ns, 0.25 * i, 0.0) for i, f in enumerate(fr) if i >= track_from_frame]
     p = write_stereo_bag(tmp_path / "a.bag", fr, cameras=cameras(), odometry=odo)
     res = extract(p, tmp_path / "out", ExtractOptions())
     assert res.position_clock == "header" and "record times" not in " ".join(res.notes)
-    table = pd.read_csv(tmp_path / "out" / "frames.csv")
-    assert table["frame"].tolist() == [frame_name(f.header_ns) for f in fr]
-    np.testing.assert_allclose(table["position_m"], 0.25 * np.arange(6) - 0.1, atol=1e-6)
+    table = pd.read_csv(tmp_path / "out" / "frames.csv").set_index("frame")
+    for i, f in enumerate(fr):
+        if i != 5 and i >= track_from_frame:
+            along = 0.25 * (i - track_from_frame) - 0.1        # the path is measured from its first sample
+            assert abs(table.loc[frame_name(f.header_ns), "position_m"] - along) < 1e-6
 
 
 def test_repeated_stamps_do_not_merge_frames(tmp_path):

@@ -25,6 +25,7 @@ __all__ = [
     "Track",
     "along_track",
     "choose_clock",
+    "clock_offset_ns",
     "net_displacement_m",
     "path_length_m",
     "positions_at",
@@ -36,6 +37,7 @@ __all__ = [
 
 SOURCES = ("navsatfix", "odometry", "tf")
 CLOCKS = ("header", "record")       # the messages' header stamps, or the times the recorder logged them
+MAX_CLOCK_GAP_S = 2.0               # header-vs-record offsets of camera and positions differing by more: two clocks
 CHILD_FRAMES = ("base_link", "base_footprint", "base")
 PARENT_FRAMES = ("odom", "map", "world")
 
@@ -357,30 +359,47 @@ def stationary(positions_m, stamps_ns, min_speed_m_s: float = 0.02) -> np.ndarra
     return result
 
 
-def choose_clock(header_track: Track | None, record_track: Track | None, header_ns, record_ns) -> tuple[str, str | None]:
+def clock_offset_ns(header_ns, record_ns) -> int:
+    """Median of header stamp minus record time, int ns, over messages given in the same order: how
+    far a publisher's clock and latency put its stamps from the recorder's clock (0 for none)."""
+    h, r = _stamps(header_ns), _stamps(record_ns)
+    if len(h) != len(r):
+        raise PositionError(f"{len(h)} header stamps but {len(r)} record times")
+    return int(np.median(h - r)) if len(h) else 0
+
+
+def choose_clock(header_track: Track | None, record_track: Track | None, header_ns, record_ns,
+                 track_offset_ns: int, max_gap_s: float = MAX_CLOCK_GAP_S) -> tuple[str, str | None]:
     """(``"header"`` or ``"record"``, why): the clock to read the camera's positions on, with its track.
 
     ``header_track`` is the robot's path at its messages' header stamps and ``record_track`` the same
-    path at the times the bag recorder logged them; ``header_ns`` and ``record_ns`` are the same
-    camera images' header stamps and record times (int64 ns). Header stamps are when an image was
-    taken, so they are used unless the record clock places more distinct images on its track: a
-    camera clock that never ran (every stamp 0, or one frozen value) or that counts from power-on
-    puts its images off the path, while the recorder stamped images and positions alike. ``why`` is
-    None for ``"header"``, else a sentence saying what was wrong with the header stamps.
+    path at the times the bag recorder logged them; ``track_offset_ns`` is those messages'
+    :func:`clock_offset_ns`. ``header_ns`` and ``record_ns`` are some camera images' header stamps
+    and record times (int64 ns, the same images in the same order). Header stamps say when an image
+    was taken, so they are the clock unless they are plainly not on the clock of the positions:
+
+    * the position messages' header stamps do not advance (one value), or the images' do not (a
+      camera clock that never ran: every stamp 0, or one frozen value);
+    * the images' stamps stand off the recorder's clock by more than ``max_gap_s`` beyond what the
+      position messages' do: a camera clock counting from power-on, a computer without time sync,
+      GPS time against UTC. Transport latency moves a stamp from its record time by far less.
+
+    These do not depend on where the track starts or which images are given, so every window of a bag
+    reads its frames on the same clock. ``"record"`` needs a record track with two distinct times.
+    ``why`` is None for ``"header"``, else a sentence saying what was wrong with the header stamps.
     """
     header_ns, record_ns = _stamps(header_ns), _stamps(record_ns)
-
-    def placed(track: Track | None, t: np.ndarray) -> int:
-        if track is None or len(np.unique(track.stamps_ns)) < 2:
-            return 0
-        t = np.unique(t)
-        return int(np.isfinite(positions_at(track, t)).sum())
-
-    on_header, on_record = placed(header_track, header_ns), placed(record_track, record_ns)
-    if on_record <= on_header:
+    if record_track is None or len(np.unique(record_track.stamps_ns)) < 2 or not len(header_ns):
         return "header", None
-    n, distinct = len(header_ns), len(np.unique(header_ns))
-    wrong = (f"repeat ({distinct} distinct among {n} images)" if distinct < n
-             else f"place {on_header} of {n} images on the track's header times")
-    return "record", (f"the camera's header stamps {wrong}: positions are read at the bag's record times "
-                      f"instead, which place {on_record}")
+    instead = "positions are read at the bag's record times instead"
+    if header_track is None or len(np.unique(header_track.stamps_ns)) < 2:
+        return "record", f"the position messages' header stamps do not advance: {instead}"
+    distinct = len(np.unique(header_ns))
+    if len(header_ns) >= 2 and distinct == 1:
+        return "record", (f"the camera's header stamps do not advance (one value, {int(header_ns[0])}, "
+                          f"among {len(header_ns)} images): {instead}")
+    gap_s = (clock_offset_ns(header_ns, record_ns) - int(track_offset_ns)) / 1e9
+    if abs(gap_s) > max_gap_s:
+        return "record", (f"the camera's header stamps stand {gap_s:+.1f} s off the recorder's clock beyond "
+                          f"what the position messages' do (a clock of its own): {instead}")
+    return "header", None
