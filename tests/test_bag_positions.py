@@ -310,51 +310,52 @@ def _odometry_at(stamps_ns):
     return track_from_odometry(stamps_ns, 0.1 * np.arange(len(stamps_ns)), np.zeros(len(stamps_ns)))
 
 
-def test_clock_offset_is_the_median_of_header_minus_record():
+def test_clock_offset_is_the_median_header_stamp_less_the_median_record_time():
     rec = T0 + np.arange(5) * NS
-    assert clock_offset_ns(rec - np.array([40, 50, 60, 50, 3000]) * 1_000_000, rec) == -50_000_000
+    assert clock_offset_ns(rec - 50_000_000, rec) == -50_000_000
+    assert clock_offset_ns((rec - 50_000_000)[::-1], rec) == -50_000_000       # order does not matter
     assert clock_offset_ns([], []) == 0
     with pytest.raises(PositionError):
         clock_offset_ns([1, 2], [1])
 
 
 @pytest.mark.parametrize("late_track_s", [0, 3.5, 30])
-def test_the_header_clock_stays_through_latency_a_late_track_and_a_repeated_stamp(late_track_s):
-    # images logged 80 ms after they were taken, odometry 5 ms after; the track may start well after the camera
+@pytest.mark.parametrize("image_delay_s, track_delay_s", [(0.08, 0.005), (0.05, 3.0), (2.5, 0.0)])
+def test_the_header_clock_stays_through_delays_a_late_track_and_a_repeated_stamp(late_track_s, image_delay_s,
+                                                                                 track_delay_s):
+    # Images and positions logged late, seconds late for a slow node or a radio link; the track may
+    # start well after the camera, and a driver may send one stamp twice.
     t = T0 + int(late_track_s * NS) + np.arange(10) * NS
     images = T0 + np.arange(20) * 100_000_000
-    images[5] = images[4]                                   # a driver that sent one image twice
-    clock, why = choose_clock(_odometry_at(t), _odometry_at(t + 5_000_000), images, images + 80_000_000,
-                              track_offset_ns=-5_000_000)
+    images[5] = images[4]
+    clock, why = choose_clock(_odometry_at(t), _odometry_at(t + int(track_delay_s * NS)), images,
+                              images + int(image_delay_s * NS))
     assert (clock, why) == ("header", None)
 
 
 @pytest.mark.parametrize("header, says", [("zero", "do not advance"), ("frozen", "do not advance"),
-                                          ("since power-on", "stand -1700000000.0 s off"),
-                                          ("30 s behind", "stand -30.0 s off"), ("GPS time", "stand +18.0 s off")])
+                                          ("since power-on", "are 1700000000.0 s apart"),
+                                          ("30 s behind", "are 30.0 s apart"), ("GPS time", "are 18.0 s apart")])
 def test_a_camera_clock_of_its_own_gives_way_to_the_record_clock(header, says):
     t = T0 + np.arange(10) * NS
     rec = T0 + 60 * NS + np.arange(8) * 100_000_000           # outside the track: the rule does not look at spans
     hdr = {"zero": np.zeros(8, np.int64), "frozen": np.full(8, t[4]), "since power-on": rec - T0,
            "30 s behind": rec - 30 * NS, "GPS time": rec + 18 * NS}[header]
-    clock, why = choose_clock(_odometry_at(t), _odometry_at(t), hdr, rec, track_offset_ns=0)
+    clock, why = choose_clock(_odometry_at(t), _odometry_at(t), hdr, rec)
     assert clock == "record" and says in why and why.endswith("positions are read at the bag's record times instead")
 
 
 def test_positions_with_a_frozen_header_stamp_give_way_to_the_record_clock():
     t = T0 + np.arange(10) * NS
-    clock, why = choose_clock(_odometry_at(np.zeros(10, np.int64)), _odometry_at(t), t[2:8], t[2:8],
-                              track_offset_ns=-T0)
+    clock, why = choose_clock(_odometry_at(np.zeros(10, np.int64)), _odometry_at(t), t[2:8], t[2:8])
     assert clock == "record" and why.startswith("the position messages' header stamps do not advance")
 
 
 def test_without_a_usable_record_track_or_images_the_header_clock_stays():
     t = T0 + np.arange(10) * NS
     zeros = np.zeros(5, np.int64)
-    assert choose_clock(_odometry_at(t), None, zeros, t[:5], track_offset_ns=0) == ("header", None)
-    assert choose_clock(_odometry_at(t), _odometry_at(np.full(10, T0)), zeros, t[:5], track_offset_ns=0) \
-        == ("header", None)
-    assert choose_clock(_odometry_at(t), _odometry_at(t), zeros[:0], zeros[:0], track_offset_ns=0) == ("header", None)
-    # two clocks 1.9 s apart are within what transport latency and a tf broadcaster's lead can explain
-    assert choose_clock(_odometry_at(t), _odometry_at(t), t[:5] + 1_900_000_000, t[:5], track_offset_ns=0) \
-        == ("header", None)
+    assert choose_clock(_odometry_at(t), None, zeros, t[:5]) == ("header", None)
+    assert choose_clock(_odometry_at(t), _odometry_at(np.full(10, T0)), zeros, t[:5]) == ("header", None)
+    assert choose_clock(_odometry_at(t), _odometry_at(t), zeros[:0], zeros[:0]) == ("header", None)
+    # clocks 9.5 s apart are within the limit: a stream that late cannot be told from another clock
+    assert choose_clock(_odometry_at(t), _odometry_at(t), t[:5] + 9_500_000_000, t[:5]) == ("header", None)

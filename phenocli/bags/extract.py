@@ -45,8 +45,8 @@ from .reader import Bag
 
 PAIR_WINDOW_NS = 2_000_000_000      # an image waits this long (record time) for its partner
 # What an extraction writes from a bag, beyond the phenocli version (which releases bump): a change
-# to it makes a rerun read a bag again rather than replay an earlier extraction. 2: positions can be
-# read at record times (choose_clock).
+# to it makes a rerun read a bag again (every extraction, camera ones too, once) rather than replay
+# an earlier extraction. 2: positions can be read at record times (choose_clock).
 EXTRACTION = 2
 PEEK_IMAGES = 20                    # images whose stamps choose the clock positions are read on
 
@@ -274,10 +274,10 @@ def _camera_infos(bag: Bag, topics: dict[str, str | None], notes: list[str] | No
 
 
 def _read_track(bag: Bag, source: str, topic: str, base_frame: str | None, notes: list[str] | None = None):
-    """(the Track of one position topic at its header stamps, the same at its record times, the
-    messages' :func:`~phenocli.bags.positions.clock_offset_ns`), built from compact arrays as
-    messages are decoded (memory: a few numbers per message, not the messages). A message that does
-    not decode is skipped, and its topic added to ``notes`` (once per message)."""
+    """(the Track of one position topic at its header stamps, the same samples at their record
+    times), built from compact arrays as messages are decoded (memory: a few numbers per message,
+    not the messages). A message that does not decode is skipped, and its topic added to ``notes``
+    (once per message)."""
     stamps, logs, a, b, c = [], [], [], [], []
     tfs = []
     frame = (base_frame or "").lstrip("/")
@@ -309,18 +309,15 @@ def _read_track(bag: Bag, source: str, topic: str, base_frame: str | None, notes
                     tr, q = t.transform.translation, t.transform.rotation
                     tfs.append((header_stamp_ns(t), m.log_ns, parent, child, tr.x, tr.y, tr.z, q.x, q.y, q.z, q.w))
     if source == "navsat":
-        tracks = [pos.track_from_navsat(np.array(t, np.int64), a, b, c) for t in (stamps, logs)]
-    elif source == "odometry":
-        tracks = [pos.track_from_odometry(np.array(t, np.int64), a, b) for t in (stamps, logs)]
-    else:
-        tracks = [pos.track_from_tf([(tf[k], *tf[2:]) for tf in tfs], child=base_frame) for k in (0, 1)]
-        stamps, logs = [tf[0] for tf in tfs], [tf[1] for tf in tfs]
-    return tracks[0], tracks[1], pos.clock_offset_ns(stamps, logs)
+        return tuple(pos.track_from_navsat(np.array(t, np.int64), a, b, c) for t in (stamps, logs))
+    if source == "odometry":
+        return tuple(pos.track_from_odometry(np.array(t, np.int64), a, b) for t in (stamps, logs))
+    return tuple(pos.track_from_tf([(tf[k], *tf[2:]) for tf in tfs], child=base_frame) for k in (0, 1))
 
 
 def _track(bag: Bag, opts: ExtractOptions, res: ExtractResult):
-    """:func:`_read_track`'s (Track at header stamps, at record times, clock offset) and the source,
-    or (None, 'none'):
+    """:func:`_read_track`'s (Track at header stamps, at record times) and the source, or
+    (None, 'none'):
     the first source the bag has (auto) that gives two usable samples, each read only when the ones
     before it failed."""
     info = bag.info
@@ -355,12 +352,10 @@ def _track(bag: Bag, opts: ExtractOptions, res: ExtractResult):
 
 def _image_times(bag: Bag, topic: str, lo: int | None, hi: int | None) -> tuple[np.ndarray, np.ndarray]:
     """(header stamps, record times), int64 ns, of the first PEEK_IMAGES images of ``topic`` in the
-    window that decode (of at most ten times as many): enough to tell a camera clock that never ran
-    or runs apart from one on the robot's time."""
+    window that decode: enough to tell a camera clock that never ran or runs apart from one on the
+    robot's time."""
     header, record = [], []
-    for k, m in enumerate(bag.messages([topic], lo, hi)):
-        if k >= 10 * PEEK_IMAGES:
-            break
+    for m in bag.messages([topic], lo, hi):
         try:
             msg = bag.decode(m)
         except PhenoError:
@@ -574,8 +569,7 @@ def extract(bag_path: Path | str, out: Path | str, opts: ExtractOptions | None =
         hi = None if opts.end_s is None else t0 + int(opts.end_s * 1e9)
         track = None
         if tracks is not None:
-            res.position_clock, why = pos.choose_clock(tracks[0], tracks[1], *_image_times(bag, left_t, lo, hi),
-                                                       track_offset_ns=tracks[2])
+            res.position_clock, why = pos.choose_clock(*tracks, *_image_times(bag, left_t, lo, hi))
             track = tracks[pos.CLOCKS.index(res.position_clock)]
             if why:
                 res.notes.append(why)

@@ -37,7 +37,7 @@ __all__ = [
 
 SOURCES = ("navsatfix", "odometry", "tf")
 CLOCKS = ("header", "record")       # the messages' header stamps, or the times the recorder logged them
-MAX_CLOCK_GAP_S = 2.0               # header-vs-record offsets of camera and positions differing by more: two clocks
+MAX_CLOCK_GAP_S = 10.0              # header-vs-record offsets of camera and positions differing by more: two clocks
 CHILD_FRAMES = ("base_link", "base_footprint", "base")
 PARENT_FRAMES = ("odom", "map", "world")
 
@@ -360,33 +360,40 @@ def stationary(positions_m, stamps_ns, min_speed_m_s: float = 0.02) -> np.ndarra
 
 
 def clock_offset_ns(header_ns, record_ns) -> int:
-    """Median of header stamp minus record time, int ns, over messages given in the same order: how
-    far a publisher's clock and latency put its stamps from the recorder's clock (0 for none)."""
+    """Median header stamp minus median record time, int ns, of the same messages (in any order):
+    how far a publisher's clock and its latency put its stamps from the recorder's clock (0 for none)."""
     h, r = _stamps(header_ns), _stamps(record_ns)
     if len(h) != len(r):
         raise PositionError(f"{len(h)} header stamps but {len(r)} record times")
-    return int(np.median(h - r)) if len(h) else 0
+    return _median_ns(h) - _median_ns(r) if len(h) else 0
+
+
+def _median_ns(t: np.ndarray) -> int:
+    # in int64: float64 (np.median) rounds epoch nanoseconds to a quarter of a microsecond
+    t = np.sort(t)
+    lo, hi = int(t[(len(t) - 1) // 2]), int(t[len(t) // 2])
+    return lo + (hi - lo) // 2
 
 
 def choose_clock(header_track: Track | None, record_track: Track | None, header_ns, record_ns,
-                 track_offset_ns: int, max_gap_s: float = MAX_CLOCK_GAP_S) -> tuple[str, str | None]:
+                 max_gap_s: float = MAX_CLOCK_GAP_S) -> tuple[str, str | None]:
     """(``"header"`` or ``"record"``, why): the clock to read the camera's positions on, with its track.
 
-    ``header_track`` is the robot's path at its messages' header stamps and ``record_track`` the same
-    path at the times the bag recorder logged them; ``track_offset_ns`` is those messages'
-    :func:`clock_offset_ns`. ``header_ns`` and ``record_ns`` are some camera images' header stamps
-    and record times (int64 ns, the same images in the same order). Header stamps say when an image
-    was taken, so they are the clock unless they are plainly not on the clock of the positions:
+    ``header_track`` is the robot's path at its messages' header stamps and ``record_track`` the
+    same samples at the times the bag recorder logged them; ``header_ns`` and ``record_ns`` are some
+    camera images' header stamps and record times (int64 ns, the same images). Header stamps say
+    when an image was taken, so they are the clock unless they are plainly not on the clock of the
+    positions:
 
     * the position messages' header stamps do not advance (one value), or the images' do not (a
       camera clock that never ran: every stamp 0, or one frozen value);
-    * the images' stamps stand off the recorder's clock by more than ``max_gap_s`` beyond what the
-      position messages' do: a camera clock counting from power-on, a computer without time sync,
-      GPS time against UTC. Transport latency moves a stamp from its record time by far less.
+    * the images' and the positions' :func:`clock_offset_ns` differ by more than ``max_gap_s``: a
+      camera clock counting from power-on, GPS time against UTC (18 s), a computer far out of time
+      sync. A stream that reaches the recorder late moves its offset by its delay too, seconds at
+      worst, which is why the limit is well above that: a smaller clock difference stays unseen.
 
-    These do not depend on where the track starts or which images are given, so every window of a bag
-    reads its frames on the same clock. ``"record"`` needs a record track with two distinct times.
-    ``why`` is None for ``"header"``, else a sentence saying what was wrong with the header stamps.
+    None of these looks at where the track starts. ``"record"`` needs a record track with two
+    distinct times. ``why`` is None for ``"header"``, else a sentence saying what was wrong.
     """
     header_ns, record_ns = _stamps(header_ns), _stamps(record_ns)
     if record_track is None or len(np.unique(record_track.stamps_ns)) < 2 or not len(header_ns):
@@ -398,8 +405,9 @@ def choose_clock(header_track: Track | None, record_track: Track | None, header_
     if len(header_ns) >= 2 and distinct == 1:
         return "record", (f"the camera's header stamps do not advance (one value, {int(header_ns[0])}, "
                           f"among {len(header_ns)} images): {instead}")
-    gap_s = (clock_offset_ns(header_ns, record_ns) - int(track_offset_ns)) / 1e9
+    gap_s = (clock_offset_ns(header_ns, record_ns)
+             - clock_offset_ns(header_track.stamps_ns, record_track.stamps_ns)) / 1e9
     if abs(gap_s) > max_gap_s:
-        return "record", (f"the camera's header stamps stand {gap_s:+.1f} s off the recorder's clock beyond "
-                          f"what the position messages' do (a clock of its own): {instead}")
+        return "record", (f"the camera's and the position messages' header stamps are {abs(gap_s):.1f} s apart "
+                          f"against the recorder's clock, more than {max_gap_s:g} s (two clocks): {instead}")
     return "header", None
