@@ -919,3 +919,15 @@ def test_a_run_that_finds_no_ground_says_so(folder):
     assert any(w.startswith("no ground plane in 3 of 3 frame(s) with stalks") and "max_tilt_deg" in w for w in warnings)
     r = invoke("width", inp, "-d", coco, "-o", tmp := out.parent / "out2", "-q")
     assert not json.loads((tmp / "run.json").read_text())["result"]["warnings"]
+
+
+def test_boxes_off_their_stalks_never_give_a_negative_width_or_depth(tmp_path):
+    # Another folder's boxes, 5 cm off this folder's stalks: on the ground behind, whose disparity
+    # line fitted on the box's lower rows ran below zero at the set height (width_mm -2421, "ok").
+    coco = write_input_folder(tmp_path / "a")
+    write_input_folder(tmp_path / "b", x_offsets=(0.02, -0.02, 0.0))
+    assert invoke("width", tmp_path / "b", "-d", coco, "-o", tmp_path / "out", "-q").exit_code == 0
+    stalks = pd.read_csv(tmp_path / "out" / "stalks.csv")
+    assert len(stalks) == 3
+    assert not (stalks["width_mm"] <= 0).any() and not (stalks["depth_m"] <= 0).any()
+    assert (stalks.loc[stalks["width_mm"].isna(), "status"] != "ok").all()

@@ -389,6 +389,8 @@ def measure_stalk(det: Detection, mask: np.ndarray | None, disparity: np.ndarray
             expected = float(np.polyval(profile, cy_a))
             if abs(d_ax - expected) > margin:
                 d_ax = expected  # a nearer object's disparity has bled over the stalk here
+            if not d_ax > 0:
+                continue  # the line, fitted on other rows, runs out of the image's depths here: no depth
         if any(_occluded_end(a, e, d_ax, disparity, labels, own_label, margin) for e in (0, 1)):
             continue
         z_ax = cam.fx * cam.baseline_m / d_ax
