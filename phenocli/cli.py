@@ -74,6 +74,7 @@ def _run(pipeline_ref: str, input: Path, out: Path, calib, detections, sets, for
          extra: list[tuple[str, str, object]] | None = None, bag_opts=None, label: str | None = None) -> None:
     """Run a pipeline on a frame folder, or on each bag an input stands for (extracted first)."""
     from .bags.batch import bag_inputs, check_out, dry_run_lines, prepare_bags, write_batch_failures
+    from .inputs import row_folders
     from .pipeline import load_pipeline, parse_override
     try:
         from_set = [parse_override(s) for s in (sets or [])]
@@ -85,11 +86,19 @@ def _run(pipeline_ref: str, input: Path, out: Path, calib, detections, sets, for
         pipeline = load_pipeline(pipeline_ref, from_set + (extra or []))
         bags = bag_inputs(input)
         if bags is None:
+            rows = row_folders(input, left_only=not pipeline.reads_depth, out=out)
+            if rows is not None:
+                _run_rows(pipeline, rows, out, calib, detections, force, dry_run, overlays, quiet, label)
+                return
             _run_folder(pipeline, input, out, calib, detections, force, dry_run, overlays, quiet, label=label)
             return
         if bag_opts is None:
             bag_opts = _bag_options(calib, None, None, None, None, 1, 0.0, quiet)
         single = len(bags) == 1 and bags[0] == input
+        beside = row_folders(input, left_only=not pipeline.reads_depth, out=out) if not single else None
+        if beside:
+            typer.echo(f"phenocli: note: {len(beside)} frame folder(s) beside the bags in {input} are not run "
+                       f"(e.g. {beside[0].name}): give each as INPUT", err=True)
         if dry_run:
             check_out(out, single, probe=False)
             typer.echo("\n".join(dry_run_lines(bags, out, bag_opts, single)))
@@ -125,6 +134,37 @@ def _run(pipeline_ref: str, input: Path, out: Path, calib, detections, sets, for
             typer.echo(f"  {len(failed)} problem(s) recorded in {path}", err=True)
             # no bag run at all is bad input, as it is for one bag; some run: the batch went on
             worst = max(worst, EXIT_FAILED_FRAMES if processed else EXIT_BAD_INPUT)
+    if worst:
+        raise typer.Exit(worst)
+
+
+def _run_rows(pipeline, rows: list[Path], out: Path, calib, detections, force, dry_run, overlays, quiet,
+              label: str | None) -> None:
+    """Run ``pipeline`` on each frame folder of a data drive's folder into ``OUT/NAME``; a folder that
+    cannot be run is a row of ``OUT/failures.csv`` (source, stage, problem) and the others go on."""
+    from .bags.batch import check_batch_out, write_batch_failures
+    check_batch_out(out, probe=not dry_run)
+    failed: list[tuple[str, str, str]] = []
+    worst = processed = 0
+    for row in rows:
+        if dry_run:
+            typer.echo(f"folder {row} -> {out / row.name}")
+        try:
+            code = _run_folder(pipeline, row, out / row.name, calib, detections, force, dry_run, overlays, quiet,
+                               exit=False, label=label)
+        except PhenoError as exc:
+            failed.append((str(row), pipeline.name, str(exc)))
+            typer.echo(f"phenocli: {exc} (skipped)", err=True)
+            continue
+        worst = max(worst, code)
+        processed += 1
+    if dry_run:
+        return
+    path = write_batch_failures(out, failed)
+    typer.echo(f"{processed} of {len(rows)} folder(s) processed → {out}")
+    if path is not None:
+        typer.echo(f"  {len(failed)} problem(s) recorded in {path}", err=True)
+        worst = max(worst, EXIT_FAILED_FRAMES if processed else EXIT_BAD_INPUT)
     if worst:
         raise typer.Exit(worst)
 

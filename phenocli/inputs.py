@@ -255,6 +255,30 @@ def discover(root: Path, left_only: bool = False) -> Discovery:
     return disc
 
 
+def holds_frames(folder: Path, left_only: bool = False) -> bool:
+    """Whether ``folder`` looks like a frame folder (cheaply, without reading a file): a ``left/``
+    folder or ``NAME_left`` images in it; with ``left_only`` any image directly in it too."""
+    if not folder.is_dir():
+        return False
+    if _folder(folder, "left").is_dir():
+        return True
+    images = _images_in(folder)
+    return bool(images) if left_only else any(stem.lower().endswith("_left") for stem in images)
+
+
+def row_folders(root: Path, left_only: bool = False, out: Path | None = None) -> list[Path] | None:
+    """The frame folders a data drive's folder stands for: the subfolders (by name, hidden ones left
+    out) that :func:`holds_frames`, when ``root`` holds no frames itself; None otherwise, and when
+    no subfolder does. ``out``, a run's output folder inside ``root``, is never one of them."""
+    root = Path(root)
+    if not root.is_dir() or holds_frames(root, left_only):
+        return None
+    skip = Path(out).resolve() if out is not None else None
+    rows = [p for p in sorted(root.iterdir()) if not p.name.startswith(".") and p.is_dir()
+            and p.resolve() != skip and holds_frames(p, left_only)]
+    return rows or None
+
+
 def _local_metres(lat: np.ndarray, lon: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """East/north metres from the first fix, equirectangular (good to mm over a field's few hundred metres)."""
     r_earth = 6_378_137.0

@@ -1039,6 +1039,17 @@ def test_dry_run_on_a_folder_of_bags_checks_the_out(tmp_path):
     assert r.exit_code == 2 and "--out exists and is not a folder" in r.output, r.output
 
 
+def test_frame_folders_beside_bags_are_named_as_not_run(tmp_path):
+    drives = tmp_path / "drives"
+    (drives / "row_7" / "left").mkdir(parents=True)
+    (drives / "row_7" / "right").mkdir()
+    write_stereo_bag(drives / "a.bag", frames(1), cameras=cameras())
+    r = CliRunner().invoke(app, ["count", str(drives), "--out", str(tmp_path / "o"), "--dry-run"])
+    assert r.exit_code == 0, r.output
+    assert "1 frame folder(s) beside the bags" in r.output and "(e.g. row_7)" in r.output
+    assert f"bag {drives / 'a.bag'}" in r.output
+
+
 def test_a_stray_frame_of_any_readable_extension_is_removed_with_the_unselected(tmp_path):
     bag, out = _extracted(tmp_path, 4)
     for side in ("left", "right"):

@@ -921,6 +921,51 @@ def test_a_run_that_finds_no_ground_says_so(folder):
     assert not json.loads((tmp / "run.json").read_text())["result"]["warnings"]
 
 
+# ------------------------------------------------------------------------------ a drive of row folders
+
+def test_a_folder_of_row_folders_runs_each_into_its_own_out_and_records_the_bad_one(tmp_path):
+    drive, out = tmp_path / "drive", tmp_path / "out"
+    coco = write_input_folder(drive / "row_a")
+    write_input_folder(drive / "row_b")                        # the same frames: one boxes file fits both
+    (drive / "row_c" / "left").mkdir(parents=True)             # a row whose images never arrived
+    (drive / "notes").mkdir()
+    (drive / "notes" / "field.txt").write_text("rain on the 12th")
+    r = invoke("width", drive, "-d", coco, "-o", out, "-q")
+    assert r.exit_code == 1, r.output
+    assert "2 of 3 folder(s) processed" in r.output
+    assert sorted(p.name for p in out.iterdir()) == ["failures.csv", "row_a", "row_b"]
+    for row in ("row_a", "row_b"):
+        stalks = pd.read_csv(out / row / "stalks.csv")
+        assert len(stalks) == 3 and stalks["width_mm"].to_numpy() == pytest.approx(20.0, abs=1.0)
+        assert json.loads((out / row / "run.json").read_text())["inputs"]["folder"].endswith(row)
+    fail = pd.read_csv(out / "failures.csv")
+    assert list(fail.columns) == ["source", "stage", "problem"] and len(fail) == 1
+    assert fail.loc[0, "source"].endswith("row_c") and "no stereo pairs found" in fail.loc[0, "problem"]
+    # the night after: nothing new is redone, and a row that now has its frames is run
+    shutil.rmtree(drive / "row_c")
+    write_input_folder(drive / "row_c")
+    r = invoke("width", drive, "-d", coco, "-o", out, "-q")
+    assert r.exit_code == 0, r.output
+    assert r.output.count("0 frame(s) processed, 3 already done") == 2
+    assert "3 frame(s) processed, 0 already done" in r.output and not (out / "failures.csv").exists()
+
+
+def test_a_drive_whose_out_lies_inside_it_and_a_dry_run(tmp_path):
+    drive = tmp_path / "drive"
+    coco = write_input_folder(drive / "row_a")
+    out = drive / "phenocli_out"
+    assert invoke("width", drive, "-d", coco, "-o", out, "-q").exit_code == 0
+    r = invoke("width", drive, "-d", coco, "-o", out, "-q", "--dry-run")
+    assert r.exit_code == 0, r.output
+    assert f"folder {drive / 'row_a'} -> {out / 'row_a'}" in r.output and "phenocli_out ->" not in r.output
+    # an OUT whose failures.csv is not a batch's is refused before anything runs
+    other = tmp_path / "other"
+    other.mkdir()
+    (other / "failures.csv").write_text("frame,file,stage,problem\n")
+    r = invoke("width", drive, "-d", coco, "-o", other, "-q")
+    assert r.exit_code == 2 and "is not the failures.csv of a folder of bags" in r.output
+
+
 def test_boxes_off_their_stalks_never_give_a_negative_width_or_depth(tmp_path):
     # Another folder's boxes, 5 cm off this folder's stalks: on the ground behind, whose disparity
     # line fitted on the box's lower rows ran below zero at the set height (width_mm -2421, "ok").
