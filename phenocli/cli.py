@@ -35,8 +35,9 @@ def main(version: bool = typer.Option(False, "--version", callback=_version, is_
     pass
 
 
-InputArg = typer.Argument(..., help="Folder of stereo frames (left/ + right/, or NAME_left/NAME_right), a ROS bag "
-                          "(.bag, .mcap, .db3, ROS 2 bag folder) or a folder of bags.")
+InputArg = typer.Argument(..., help="Folder of stereo frames (left/ + right/, or NAME_left/NAME_right), a folder of "
+                          "such folders (one per row), a ROS bag (.bag, .mcap, .db3, ROS 2 bag folder) or a folder "
+                          "of bags.")
 OutOpt = typer.Option(..., "--out", "-o", help="Output folder (created; reruns skip finished frames).")
 CalibOpt = typer.Option(None, "--calib", help="Calibration folder or file (default: INPUT/calibration/).")
 DetOpt = typer.Option(None, "--detections", "-d", help="Stalk detections (COCO JSON with boxes/masks, or CSV of "
@@ -88,7 +89,7 @@ def _run(pipeline_ref: str, input: Path, out: Path, calib, detections, sets, for
         if bags is None:
             rows = row_folders(input, left_only=not pipeline.reads_depth, out=out)
             if rows is not None:
-                _run_rows(pipeline, rows, out, calib, detections, force, dry_run, overlays, quiet, label)
+                _run_rows(pipeline, input, rows, out, calib, detections, force, dry_run, overlays, quiet, label)
                 return
             _run_folder(pipeline, input, out, calib, detections, force, dry_run, overlays, quiet, label=label)
             return
@@ -127,6 +128,8 @@ def _run(pipeline_ref: str, input: Path, out: Path, calib, detections, sets, for
             continue
         worst = max(worst, code)
         processed += 1
+        if code and not single and (lost := _lost_frames(r.out)):
+            failed.append((str(r.bag), pipeline.name, lost))
     if not single:
         path = write_batch_failures(out, failed)
         typer.echo(f"{processed} of {len(runs)} bag(s) processed → {out}")
@@ -138,14 +141,25 @@ def _run(pipeline_ref: str, input: Path, out: Path, calib, detections, sets, for
         raise typer.Exit(worst)
 
 
-def _run_rows(pipeline, rows: list[Path], out: Path, calib, detections, force, dry_run, overlays, quiet,
-              label: str | None) -> None:
+def _run_rows(pipeline, drive: Path, rows: list[Path], out: Path, calib, detections, force, dry_run, overlays,
+              quiet, label: str | None) -> None:
     """Run ``pipeline`` on each frame folder of a data drive's folder into ``OUT/NAME``; a folder that
-    cannot be run is a row of ``OUT/failures.csv`` (source, stage, problem) and the others go on."""
+    cannot be run, or whose run lost frames, is a row of ``OUT/failures.csv`` (source, stage,
+    problem) and the others go on."""
     from .bags.batch import check_batch_out, write_batch_failures
+    from .inputs import holds_frames
+    if out.resolve() == drive.resolve():
+        raise PhenoError(out, "--out is the input folder: give another")
+    if holds_frames(out, left_only=not pipeline.reads_depth):
+        raise PhenoError(out, "--out holds frames (a row folder?): give another")
     check_batch_out(out, probe=not dry_run)
     failed: list[tuple[str, str, str]] = []
     worst = processed = 0
+    if dry_run:
+        others = sorted(p.name for p in drive.iterdir() if p.is_dir() and not p.name.startswith(".")
+                        and p not in rows and p.resolve() != out.resolve())
+        if others:
+            typer.echo(f"passed over (no frames): {', '.join(others)}")
     for row in rows:
         if dry_run:
             typer.echo(f"folder {row} -> {out / row.name}")
@@ -158,6 +172,8 @@ def _run_rows(pipeline, rows: list[Path], out: Path, calib, detections, force, d
             continue
         worst = max(worst, code)
         processed += 1
+        if code and (lost := _lost_frames(out / row.name)):
+            failed.append((str(row), pipeline.name, lost))
     if dry_run:
         return
     path = write_batch_failures(out, failed)
@@ -167,6 +183,18 @@ def _run_rows(pipeline, rows: list[Path], out: Path, calib, detections, force, d
         worst = max(worst, EXIT_FAILED_FRAMES if processed else EXIT_BAD_INPUT)
     if worst:
         raise typer.Exit(worst)
+
+
+def _lost_frames(run_out: Path) -> str | None:
+    """A batch's failures.csv line for one run that recorded failed or skipped frames; None when
+    its failures.csv holds only the source's own damage (a bag's, already a line of the batch's)."""
+    import pandas as pd
+    try:
+        fails = pd.read_csv(run_out / "failures.csv")
+        n = int((fails["stage"] != "extract").sum()) if "stage" in fails.columns else len(fails)
+    except (OSError, ValueError):
+        n = "some"
+    return f"{n} frame(s) or file(s) failed or were skipped: see {run_out / 'failures.csv'}" if n else None
 
 
 def _run_folder(pipeline, input: Path, out: Path, calib, detections, force, dry_run, overlays, quiet,

@@ -291,6 +291,14 @@ def _check_sizes(run_dets: dict | None, truth_coco: Path, data: dict) -> None:
                                            "truth of images at another size?")
 
 
+def _runs_inside(folder: Path) -> str:
+    """' (it holds runs: a, b, …; evaluate one)' for a batch's OUT, else ''."""
+    runs = sorted(p.name for p in folder.iterdir()
+                  if p.is_dir() and ((p / "stalks.csv").exists() or (p / "detections.json").exists()))
+    return f" (it holds the runs of a batch: {', '.join(runs[:3])}{', …' if len(runs) > 3 else ''}; evaluate one)" \
+        if runs else ""
+
+
 def evaluate_run(run_dir: Path, truth_coco: Path, row_csv: Path | None, out: Path,
                  label: str | None = None) -> pd.DataFrame:
     """Compare a run's outputs with the truth and write OUT/metrics.csv, the per-item tables and PNG charts.
@@ -319,7 +327,7 @@ def evaluate_run(run_dir: Path, truth_coco: Path, row_csv: Path | None, out: Pat
         what = (" (it is a `phenocli stems` run: score stems with `phenocli stems --truth`)"
                 if (run_dir / "stems.csv").exists() else
                 " (a run into it has not finished: run it again to finish, and then evaluate)"
-                if (run_dir / ".phenocli" / "state.json").exists() else "")
+                if (run_dir / ".phenocli" / "state.json").exists() else _runs_inside(run_dir))
         raise PhenoError(run_dir, f"not a phenocli run folder: no detections.json or stalks.csv{what}")
     # every input checked, and every figure made, before anything in OUT is removed or written
     data = check_truth_coco(truth_coco)

@@ -256,27 +256,36 @@ def discover(root: Path, left_only: bool = False) -> Discovery:
 
 
 def holds_frames(folder: Path, left_only: bool = False) -> bool:
-    """Whether ``folder`` looks like a frame folder (cheaply, without reading a file): a ``left/``
-    folder or ``NAME_left`` images in it; with ``left_only`` any image directly in it too."""
+    """Whether ``folder`` looks like a frame folder, whole or broken (cheaply, without reading an
+    image): a ``left/`` or ``right/`` folder or ``NAME_left``/``NAME_right`` images in it; with
+    ``left_only`` any image directly in it too."""
     if not folder.is_dir():
         return False
-    if _folder(folder, "left").is_dir():
+    if _folder(folder, "left").is_dir() or _folder(folder, "right").is_dir():
         return True
     images = _images_in(folder)
-    return bool(images) if left_only else any(stem.lower().endswith("_left") for stem in images)
+    return bool(images) if left_only else any(s.lower().endswith(("_left", "_right")) for s in images)
 
 
 def row_folders(root: Path, left_only: bool = False, out: Path | None = None) -> list[Path] | None:
     """The frame folders a data drive's folder stands for: the subfolders (by name, hidden ones left
     out) that :func:`holds_frames`, when ``root`` holds no frames itself; None otherwise, and when
-    no subfolder does. ``out``, a run's output folder inside ``root``, is never one of them."""
+    no subfolder does. ``out``, a run's output folder inside ``root``, is never one of them.
+    PhenoError when ``root`` holds both loose images that a ``left_only`` run would take as frames
+    and such subfolders: which is meant?"""
     root = Path(root)
-    if not root.is_dir() or holds_frames(root, left_only):
+    if not root.is_dir() or holds_frames(root, left_only=False):
         return None
     skip = Path(out).resolve() if out is not None else None
     rows = [p for p in sorted(root.iterdir()) if not p.name.startswith(".") and p.is_dir()
             and p.resolve() != skip and holds_frames(p, left_only)]
-    return rows or None
+    if not rows:
+        return None
+    if left_only and _images_in(root):
+        raise PhenoError(root, f"holds {len(_images_in(root))} image(s) and {len(rows)} folder(s) of frames "
+                               f"({', '.join(p.name for p in rows[:3])}{', …' if len(rows) > 3 else ''}): "
+                               "give one of the folders, or move the loose images into one")
+    return rows
 
 
 def _local_metres(lat: np.ndarray, lon: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -1033,7 +1033,7 @@ def test_dry_run_on_a_folder_of_bags_checks_the_out(tmp_path):
     (tmp_path / "o").mkdir()
     (tmp_path / "o" / "failures.csv").write_text("frame,problem\nx,y\n")
     r = CliRunner().invoke(app, ["count", str(drives), "--out", str(tmp_path / "o"), "--dry-run"])
-    assert r.exit_code == 2 and "is not the failures.csv of a folder of bags" in r.output, r.output
+    assert r.exit_code == 2 and "is not the failures.csv of a batch" in r.output, r.output
     (tmp_path / "f").write_text("a file")
     r = CliRunner().invoke(app, ["count", str(drives), "--out", str(tmp_path / "f"), "--dry-run"])
     assert r.exit_code == 2 and "--out exists and is not a folder" in r.output, r.output

@@ -963,7 +963,7 @@ def test_a_drive_whose_out_lies_inside_it_and_a_dry_run(tmp_path):
     other.mkdir()
     (other / "failures.csv").write_text("frame,file,stage,problem\n")
     r = invoke("width", drive, "-d", coco, "-o", other, "-q")
-    assert r.exit_code == 2 and "is not the failures.csv of a folder of bags" in r.output
+    assert r.exit_code == 2 and "is not the failures.csv of a batch" in r.output
 
 
 def test_boxes_off_their_stalks_never_give_a_negative_width_or_depth(tmp_path):
@@ -976,3 +976,48 @@ def test_boxes_off_their_stalks_never_give_a_negative_width_or_depth(tmp_path):
     assert len(stalks) == 3
     assert not (stalks["width_mm"] <= 0).any() and not (stalks["depth_m"] <= 0).any()
     assert (stalks.loc[stalks["width_mm"].isna(), "status"] != "ok").all()
+
+
+def test_a_drive_batch_reports_lost_frames_and_broken_rows_in_its_own_failures_csv(tmp_path):
+    drive, out = tmp_path / "drive", tmp_path / "out"
+    coco = write_input_folder(drive / "row_a")
+    write_input_folder(drive / "row_b")
+    (drive / "row_b" / "left" / "f1.png").write_bytes(b"\x89PNG truncated")
+    (drive / "row_c" / "right").mkdir(parents=True)             # the left camera died
+    shutil.copy(drive / "row_a" / "right" / "f0.png", drive / "row_c" / "right" / "f0.png")
+    (drive / "notes").mkdir()
+    r = invoke("width", drive, "-d", coco, "-o", out, "-q", "--dry-run")
+    assert r.exit_code == 0 and "passed over (no frames): notes" in r.output, r.output
+    r = invoke("width", drive, "-d", coco, "-o", out, "-q")
+    assert r.exit_code == 1 and "2 of 3 folder(s) processed" in r.output, r.output
+    fail = pd.read_csv(out / "failures.csv").set_index("source")
+    assert "1 frame(s) or file(s) failed" in fail.loc[str(drive / "row_b"), "problem"]
+    assert str(out / "row_b" / "failures.csv") in fail.loc[str(drive / "row_b"), "problem"]
+    assert "no stereo pairs found" in fail.loc[str(drive / "row_c"), "problem"]
+    assert str(drive / "row_a") not in fail.index
+
+
+def test_a_drive_batch_refuses_an_out_that_is_the_drive_or_a_row(tmp_path):
+    drive = tmp_path / "drive"
+    coco = write_input_folder(drive / "row_a")
+    write_input_folder(drive / "row_b")
+    for out, says in ((drive, "--out is the input folder"), (drive / "row_b", "--out holds frames")):
+        r = invoke("width", drive, "-d", coco, "-o", out, "-q")
+        assert r.exit_code == 2 and says in r.output and r.output.count("\n") == 1, r.output
+    assert not (drive / "failures.csv").exists() and not (drive / "row_a" / "row_a").exists()
+
+
+def test_detect_on_a_drive_with_loose_images_asks_which_is_meant(tmp_path):
+    drive = tmp_path / "drive"
+    write_input_folder(drive / "row_a")
+    shutil.copy(drive / "row_a" / "left" / "f0.png", drive / "thumbnail.png")
+    r = invoke("detect", drive, "-o", tmp_path / "out", "-q")
+    assert r.exit_code == 2 and "holds 1 image(s) and 1 folder(s) of frames (row_a)" in r.output, r.output
+
+
+def test_evaluate_on_a_batch_out_names_its_runs(tmp_path):
+    drive, out = tmp_path / "drive", tmp_path / "out"
+    coco = write_input_folder(drive / "row_a")
+    assert invoke("width", drive, "-d", coco, "-o", out, "-q").exit_code == 0
+    r = invoke("evaluate", out, "--truth", coco)
+    assert r.exit_code == 2 and "it holds the runs of a batch: row_a; evaluate one" in r.output, r.output

@@ -332,7 +332,7 @@ def test_an_out_that_cannot_take_the_run_is_one_line(tmp_path):
     (tmp_path / "theirs").mkdir()
     (tmp_path / "theirs" / "failures.csv").write_text("plot,reason\n3,flooded\n")
     r = run(drives, "--out", tmp_path / "theirs", "--method", "dem")
-    assert r.exit_code == 2 and "is not the failures.csv of a folder of bags" in r.output, r.output
+    assert r.exit_code == 2 and "is not the failures.csv of a batch" in r.output, r.output
     assert (tmp_path / "theirs" / "failures.csv").read_text() == "plot,reason\n3,flooded\n"
 
 

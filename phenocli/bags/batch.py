@@ -81,7 +81,7 @@ BATCH_FAILURES = ["source", "stage", "problem"]
 
 
 def check_batch_out(out: Path, probe: bool = True) -> None:
-    """PhenoError naming ``out`` when it cannot be a folder of bags' runs: a file, or a folder whose
+    """PhenoError naming ``out`` when it cannot be a batch's (bags' or row folders') runs: a file, or a folder whose
     failures.csv a batch did not write (a batch replaces it, or removes it when nothing fails).
     ``probe``: also make sure the folder can be written (not for a dry run, which writes nothing)."""
     check_out_folder(out, probe=probe)
@@ -93,8 +93,8 @@ def check_batch_out(out: Path, probe: bool = True) -> None:
         except OSError:
             header = ""
         if header != ",".join(BATCH_FAILURES):
-            raise PhenoError(f, "is not the failures.csv of a folder of bags (source, stage, problem), and a "
-                                "run would replace it: give another --out")
+            raise PhenoError(f, "is not the failures.csv of a batch (a folder of bags or of row folders: source, "
+                                "stage, problem), and a run would replace it: give another --out")
 
 
 def prepare_bags(bags: list[Path], out: Path, opts: ExtractOptions, single: bool,
