@@ -211,6 +211,10 @@ class Run:
                            "they are counted per frame but not on the row")
         for note in self.disc.notes:
             self._warn(note)
+        before = self._last_input()
+        if before is not None and before != str(self.disc.root.resolve()):
+            self._warn(f"{self.out} holds the run of another input folder, {before}: its reports are replaced by "
+                       f"this one's (give another --out to keep them)")
         if self.disc.plots_csv and counts and not self.positions:
             self._warn(f"{self.disc.plots_csv}: ignored, because no frame has a position (frames.csv)")
         # the files each stage reads besides the outputs of earlier stages (pipeline.STAGE_INPUTS)
@@ -233,6 +237,13 @@ class Run:
         """What the networks see: 'as-is' (images used as they are, by a rectified calibration or by
         none: the same image either way), else the sha256 of the calibration that rectifies them."""
         return self.calib.sha256 if self.calib.needs_rectification else "as-is"
+
+    def _last_input(self) -> str | None:
+        """The input folder OUT's run.json names (None for none, or one that cannot be read)."""
+        try:
+            return str(json.loads((self.out / "run.json").read_text())["inputs"]["folder"])
+        except (OSError, ValueError, KeyError, TypeError):
+            return None
 
     def _warn(self, text: str) -> None:
         self.warnings.append(text)

@@ -1021,3 +1021,14 @@ def test_evaluate_on_a_batch_out_names_its_runs(tmp_path):
     assert invoke("width", drive, "-d", coco, "-o", out, "-q").exit_code == 0
     r = invoke("evaluate", out, "--truth", coco)
     assert r.exit_code == 2 and "it holds the runs of a batch: row_a; evaluate one" in r.output, r.output
+
+
+def test_a_run_into_the_out_of_another_input_folder_says_so(tmp_path):
+    coco = write_input_folder(tmp_path / "row_01")
+    write_input_folder(tmp_path / "row_07")
+    out = tmp_path / "out"
+    assert "another input folder" not in invoke("width", tmp_path / "row_01", "-d", coco, "-o", out, "-q").output
+    assert "another input folder" not in invoke("width", tmp_path / "row_01", "-d", coco, "-o", out, "-q").output
+    r = invoke("width", tmp_path / "row_07", "-d", coco, "-o", out, "-q")
+    assert r.exit_code == 0 and f"holds the run of another input folder, {tmp_path / 'row_01'}" in r.output
+    assert json.loads((out / "run.json").read_text())["inputs"]["folder"] == str(tmp_path / "row_07")
