@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import copy
 import json
+import sys
 import traceback
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -247,7 +248,7 @@ class Run:
 
     def _warn(self, text: str) -> None:
         self.warnings.append(text)
-        tqdm.write(f"warning: {text}")
+        tqdm.write(f"warning: {text}", file=sys.stderr)
 
     def _depth_unit_mm(self) -> float:
         """Millimetres per stored unit of the input's depth PNGs (the disparity stage's setting)."""
@@ -563,7 +564,7 @@ class Run:
         for s in PER_FRAME[PER_FRAME.index(stage):]:
             self.state.get(s, {}).pop(frame.name, None)
         (self.out / "overlays" / f"{frame.name}.png").unlink(missing_ok=True)   # drawn by an earlier run
-        tqdm.write(f"{path}: {problem}" if path else problem)
+        tqdm.write(f"{path}: {problem}" if path else problem, file=sys.stderr)
 
     # ---- aggregate ---------------------------------------------------------------------------------
     def _aggregate(self) -> None:
