@@ -271,21 +271,23 @@ def row_folders(root: Path, left_only: bool = False, out: Path | None = None) ->
     """The frame folders a data drive's folder stands for: the subfolders (by name, hidden ones left
     out) that :func:`holds_frames`, when ``root`` holds no frames itself; None otherwise, and when
     no subfolder does. ``out``, a run's output folder inside ``root``, is never one of them.
-    PhenoError when ``root`` holds both loose images that a ``left_only`` run would take as frames
-    and such subfolders: which is meant?"""
+    A folder of photos that a ``left_only`` run takes as frames is not a drive, whatever folders of
+    images it holds beside them; but PhenoError when it also holds stereo row folders (``left/``):
+    which is meant?"""
     root = Path(root)
     if not root.is_dir() or holds_frames(root, left_only=False):
         return None
     skip = Path(out).resolve() if out is not None else None
     rows = [p for p in sorted(root.iterdir()) if not p.name.startswith(".") and p.is_dir()
             and p.resolve() != skip and holds_frames(p, left_only)]
-    if not rows:
+    if left_only and rows and _images_in(root):
+        stereo = [p for p in rows if holds_frames(p)]
+        if stereo:
+            raise PhenoError(root, f"holds {len(_images_in(root))} image(s) and {len(stereo)} folder(s) of stereo "
+                                   f"frames ({', '.join(p.name for p in stereo[:3])}{', …' if len(stereo) > 3 else ''}): "
+                                   "give one of the folders, or move the loose images into one")
         return None
-    if left_only and _images_in(root):
-        raise PhenoError(root, f"holds {len(_images_in(root))} image(s) and {len(rows)} folder(s) of frames "
-                               f"({', '.join(p.name for p in rows[:3])}{', …' if len(rows) > 3 else ''}): "
-                               "give one of the folders, or move the loose images into one")
-    return rows
+    return rows or None
 
 
 def _local_metres(lat: np.ndarray, lon: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

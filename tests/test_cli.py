@@ -1012,7 +1012,7 @@ def test_detect_on_a_drive_with_loose_images_asks_which_is_meant(tmp_path):
     write_input_folder(drive / "row_a")
     shutil.copy(drive / "row_a" / "left" / "f0.png", drive / "thumbnail.png")
     r = invoke("detect", drive, "-o", tmp_path / "out", "-q")
-    assert r.exit_code == 2 and "holds 1 image(s) and 1 folder(s) of frames (row_a)" in r.output, r.output
+    assert r.exit_code == 2 and "holds 1 image(s) and 1 folder(s) of stereo frames (row_a)" in r.output, r.output
 
 
 def test_evaluate_on_a_batch_out_names_its_runs(tmp_path):
@@ -1032,3 +1032,14 @@ def test_a_run_into_the_out_of_another_input_folder_says_so(tmp_path):
     r = invoke("width", tmp_path / "row_07", "-d", coco, "-o", out, "-q")
     assert r.exit_code == 0 and f"holds the run of another input folder, {tmp_path / 'row_01'}" in r.output
     assert json.loads((out / "run.json").read_text())["inputs"]["folder"] == str(tmp_path / "row_07")
+
+
+def test_detect_on_a_folder_of_photos_with_a_folder_of_rejects_runs_the_photos(tmp_path):
+    photos = tmp_path / "photos"
+    write_input_folder(tmp_path / "src")
+    (photos / "rejected").mkdir(parents=True)
+    for k in range(2):
+        shutil.copy(tmp_path / "src" / "left" / f"f{k}.png", photos / f"p{k}.png")
+    shutil.copy(tmp_path / "src" / "left" / "f2.png", photos / "rejected" / "p9.png")
+    r = invoke("detect", photos, "-o", tmp_path / "out", "-q", "--dry-run")
+    assert r.exit_code == 0 and "2 frame(s)" in r.output and "folder " not in r.output, r.output
