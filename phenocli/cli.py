@@ -9,14 +9,12 @@ from typing import Optional
 import typer
 
 from . import __version__
-from .errors import PhenoError
+from .errors import EXIT_BAD_INPUT, EXIT_FAILED_FRAMES, PhenoError
 from .pipeline import STAGES, shipped
 
 app = typer.Typer(add_completion=False, no_args_is_help=True, pretty_exceptions_enable=False,
                   help="Batch phenotyping of field-robot stereo frames and ROS bags: stalk count and width, tomato stems.")
 
-EXIT_FAILED_FRAMES = 1
-EXIT_BAD_INPUT = 2
 
 
 def _fatal(exc: PhenoError) -> None:
@@ -73,10 +71,13 @@ def _bag_options(calib, left, right, start, end, every, min_travel_m, quiet, **m
 
 def _run(pipeline_ref: str, input: Path, out: Path, calib, detections, sets, force, dry_run, overlays, quiet,
          extra: list[tuple[str, str, object]] | None = None, bag_opts=None, label: str | None = None) -> None:
-    """Run a pipeline on a frame folder, or on each bag an input stands for (extracted first)."""
-    from .bags.batch import bag_inputs, check_out, dry_run_lines, prepare_bags, write_batch_failures
+    """Run a pipeline on a frame folder, on each frame folder of a drive, or on each bag an input
+    stands for (extracted first)."""
+    from .bags.batch import bag_inputs, check_out, dry_run_lines, prepare_bags
+    from .batch import BatchItem, begin_batch, run_batch
     from .inputs import row_folders
     from .pipeline import load_pipeline, parse_override
+    err = lambda t: typer.echo(t, err=True)     # noqa: E731
     try:
         from_set = [parse_override(s) for s in (sets or [])]
         for stage, param, value, said in extra or []:
@@ -85,116 +86,95 @@ def _run(pipeline_ref: str, input: Path, out: Path, calib, detections, sets, for
                 raise PhenoError(None, f"{said} and --set {stage}.{param}={clash[-1]} set the same thing to two "
                                        "values: give one")
         pipeline = load_pipeline(pipeline_ref, from_set + (extra or []))
+        left_only = not pipeline.reads_depth
         bags = bag_inputs(input)
         if bags is None:
-            rows = row_folders(input, left_only=not pipeline.reads_depth, out=out)
-            if rows is not None:
-                _run_rows(pipeline, input, rows, out, calib, detections, force, dry_run, overlays, quiet, label)
+            rows = row_folders(input, left_only=left_only, out=out)
+            if rows is None:
+                _run_folder(pipeline, input, out, calib, detections, force, dry_run, overlays, quiet, label=label)
                 return
-            _run_folder(pipeline, input, out, calib, detections, force, dry_run, overlays, quiet, label=label)
-            return
-        if bag_opts is None:
-            bag_opts = _bag_options(calib, None, None, None, None, 1, 0.0, quiet)
-        single = len(bags) == 1 and bags[0] == input
-        beside = row_folders(input, left_only=not pipeline.reads_depth, out=out) if not single else None
-        if beside:
-            typer.echo(f"phenocli: note: {len(beside)} frame folder(s) beside the bags in {input} are not run "
-                       f"(e.g. {beside[0].name}): give each as INPUT", err=True)
-        if dry_run:
-            check_out(out, single, probe=False)
-            typer.echo("\n".join(dry_run_lines(bags, out, bag_opts, single)))
-            return
-        runs = prepare_bags(bags, out, bag_opts, single, lambda t: typer.echo(t, err=True),
-                            needs_calibration=pipeline.reads_depth)
+            items = _row_items(pipeline, input, rows, out, calib, detections, force, dry_run, overlays, quiet, label)
+            if items is None:       # a dry run: listed
+                return
+            noun = "folder"
+        else:
+            if bag_opts is None:
+                bag_opts = _bag_options(calib, None, None, None, None, 1, 0.0, quiet)
+            single = len(bags) == 1 and bags[0] == input
+            if not single:
+                try:
+                    beside = row_folders(input, left_only=left_only, out=out)
+                except PhenoError:      # loose images beside them too: the bags are what is run
+                    beside = None
+                if beside:
+                    err(f"phenocli: note: {len(beside)} frame folder(s) beside the bags in {input} are not run "
+                        f"(e.g. {beside[0].name}): give each as INPUT")
+            if dry_run:
+                check_out(out, single, probe=False)
+                typer.echo("\n".join(dry_run_lines(bags, out, bag_opts, single)))
+                return
+            if not single:
+                begin_batch(out, "bags")
+            runs = prepare_bags(bags, out, bag_opts, single, err, needs_calibration=pipeline.reads_depth)
+            if single:
+                r = runs[0]
+                code = _run_folder(pipeline, r.frames, r.out, None, detections, force, False, overlays, quiet,
+                                   exit=False, source_problems=[(str(r.bag), r.damage)] if r.damage else [],
+                                   label=label)
+                if code or r.warning:
+                    raise typer.Exit(max(code, EXIT_FAILED_FRAMES))
+                return
+
+            def run_bag(r):
+                return lambda: _run_folder(pipeline, r.frames, r.out, None, detections, force, False, overlays, quiet,
+                                           exit=False, source_problems=[(str(r.bag), r.damage)] if r.damage else [],
+                                           label=label)
+            items = [BatchItem(r.bag, r.out, None if r.frames is None else run_bag(r), r.problem or "no frames",
+                               r.warning) for r in runs]
+            noun = "bag"
     except PhenoError as exc:
         _fatal(exc)
-    failed: list[tuple[str, str, str]] = []
-    worst = processed = 0
-    for r in runs:
-        if r.frames is None:
-            failed.append((str(r.bag), "extract", r.problem or "no frames"))
-            continue
-        if r.warning:
-            failed.append((str(r.bag), "extract", r.warning))
-            worst = max(worst, EXIT_FAILED_FRAMES)
-        try:
-            code = _run_folder(pipeline, r.frames, r.out, None, detections, force, dry_run, overlays, quiet, exit=False,
-                               source_problems=[(str(r.bag), r.damage)] if r.damage else [], label=label)
-        except PhenoError as exc:
-            if single:
-                _fatal(exc)
-            failed.append((str(r.bag), pipeline.name, str(exc)))
-            typer.echo(f"phenocli: {exc} (skipped)", err=True)
-            continue
-        worst = max(worst, code)
-        processed += 1
-        if code and not single and (lost := _lost_frames(r.out)):
-            failed.append((str(r.bag), pipeline.name, lost))
-    if not single:
-        path = write_batch_failures(out, failed)
-        typer.echo(f"{processed} of {len(runs)} bag(s) processed → {out}")
-        if path is not None:
-            typer.echo(f"  {len(failed)} problem(s) recorded in {path}", err=True)
-            # no bag run at all is bad input, as it is for one bag; some run: the batch went on
-            worst = max(worst, EXIT_FAILED_FRAMES if processed else EXIT_BAD_INPUT)
+    worst = run_batch(items, out, pipeline.name, noun, typer.echo, err)
     if worst:
         raise typer.Exit(worst)
 
 
-def _run_rows(pipeline, drive: Path, rows: list[Path], out: Path, calib, detections, force, dry_run, overlays,
-              quiet, label: str | None) -> None:
-    """Run ``pipeline`` on each frame folder of a data drive's folder into ``OUT/NAME``; a folder that
-    cannot be run, or whose run lost frames, is a row of ``OUT/failures.csv`` (source, stage,
-    problem) and the others go on."""
-    from .bags.batch import check_batch_out, write_batch_failures
+def _row_items(pipeline, drive: Path, rows: list[Path], out: Path, calib, detections, force, dry_run, overlays,
+               quiet, label: str | None):
+    """The batch items of a drive's row folders, each run into ``OUT/NAME`` with the drive's
+    ``calibration/`` where it has none of its own and no --calib is given; None for a dry run,
+    after listing what it would run. PhenoError for an OUT that is the drive or holds frames."""
+    from .batch import BatchItem, begin_batch, check_batch_out
     from .inputs import holds_frames
     if out.resolve() == drive.resolve():
         raise PhenoError(out, "--out is the input folder: give another")
     if holds_frames(out, left_only=not pipeline.reads_depth):
         raise PhenoError(out, "--out holds frames (a row folder?): give another")
-    check_batch_out(out, probe=not dry_run)
-    failed: list[tuple[str, str, str]] = []
-    worst = processed = 0
+    shared = drive / "calibration"
+    calib_of = {row: calib if calib is not None or (row / "calibration").exists() or not shared.exists()
+                else shared for row in rows}
     if dry_run:
+        check_batch_out(out, probe=False)
+        names = {r.name for r in rows}
         others = sorted(p.name for p in drive.iterdir() if p.is_dir() and not p.name.startswith(".")
-                        and p not in rows and p.resolve() != out.resolve())
+                        and p.name not in names and p.resolve() != out.resolve())
         if others:
             typer.echo(f"passed over (no frames): {', '.join(others)}")
-    for row in rows:
-        if dry_run:
-            typer.echo(f"folder {row} -> {out / row.name}")
-        try:
-            code = _run_folder(pipeline, row, out / row.name, calib, detections, force, dry_run, overlays, quiet,
-                               exit=False, label=label)
-        except PhenoError as exc:
-            failed.append((str(row), pipeline.name, str(exc)))
-            typer.echo(f"phenocli: {exc} (skipped)", err=True)
-            continue
-        worst = max(worst, code)
-        processed += 1
-        if code and (lost := _lost_frames(out / row.name)):
-            failed.append((str(row), pipeline.name, lost))
-    if dry_run:
-        return
-    path = write_batch_failures(out, failed)
-    typer.echo(f"{processed} of {len(rows)} folder(s) processed → {out}")
-    if path is not None:
-        typer.echo(f"  {len(failed)} problem(s) recorded in {path}", err=True)
-        worst = max(worst, EXIT_FAILED_FRAMES if processed else EXIT_BAD_INPUT)
-    if worst:
-        raise typer.Exit(worst)
+        for row in rows:
+            typer.echo(f"folder {row} -> {out / row.name}" + (f" (calibration {shared})" if calib_of[row] == shared
+                                                              and calib is None else ""))
+            try:
+                _run_folder(pipeline, row, out / row.name, calib_of[row], detections, force, True, overlays, quiet,
+                            exit=False, label=label)
+            except PhenoError as exc:
+                typer.echo(f"phenocli: {exc} (would be skipped)", err=True)
+        return None
+    begin_batch(out, "folders")
 
-
-def _lost_frames(run_out: Path) -> str | None:
-    """A batch's failures.csv line for one run that recorded failed or skipped frames; None when
-    its failures.csv holds only the source's own damage (a bag's, already a line of the batch's)."""
-    import pandas as pd
-    try:
-        fails = pd.read_csv(run_out / "failures.csv")
-        n = int((fails["stage"] != "extract").sum()) if "stage" in fails.columns else len(fails)
-    except (OSError, ValueError):
-        n = "some"
-    return f"{n} frame(s) or file(s) failed or were skipped: see {run_out / 'failures.csv'}" if n else None
+    def run_row(row):
+        return lambda: _run_folder(pipeline, row, out / row.name, calib_of[row], detections, force, False, overlays,
+                                   quiet, exit=False, label=label)
+    return [BatchItem(row, out / row.name, run_row(row)) for row in rows]
 
 
 def _run_folder(pipeline, input: Path, out: Path, calib, detections, force, dry_run, overlays, quiet,

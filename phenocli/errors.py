@@ -5,6 +5,10 @@ from __future__ import annotations
 from pathlib import Path
 
 
+EXIT_FAILED_FRAMES = 1   # some frames or inputs failed and were recorded; the rest were processed
+EXIT_BAD_INPUT = 2       # bad input or config, found before any work starts
+
+
 class PhenoError(Exception):
     """A problem with the user's input: printed as one line, never as a traceback.
 

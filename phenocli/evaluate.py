@@ -292,7 +292,7 @@ def _check_sizes(run_dets: dict | None, truth_coco: Path, data: dict) -> None:
 
 
 def _runs_inside(folder: Path) -> str:
-    """' (it holds runs: a, b, …; evaluate one)' for a batch's OUT, else ''."""
+    """' (it holds the runs of a batch: a, b, …; evaluate one)' for a batch's OUT, else ''."""
     runs = sorted(p.name for p in folder.iterdir()
                   if p.is_dir() and ((p / "stalks.csv").exists() or (p / "detections.json").exists()))
     return f" (it holds the runs of a batch: {', '.join(runs[:3])}{', …' if len(runs) > 3 else ''}; evaluate one)" \

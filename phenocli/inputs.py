@@ -255,36 +255,59 @@ def discover(root: Path, left_only: bool = False) -> Discovery:
     return disc
 
 
+NOT_ROWS = frozenset({"calibration", "disparity", "depth", "failures.csv"})   # a drive's own folders, not rows
+
+
 def holds_frames(folder: Path, left_only: bool = False) -> bool:
-    """Whether ``folder`` looks like a frame folder, whole or broken (cheaply, without reading an
-    image): a ``left/`` or ``right/`` folder or ``NAME_left``/``NAME_right`` images in it; with
-    ``left_only`` any image directly in it too."""
-    if not folder.is_dir():
+    """Whether ``folder`` looks like a frame folder, whole or broken: a ``left/`` or ``right/``
+    folder (any case) or ``NAME_left``/``NAME_right`` images in it; with ``left_only`` any image
+    directly in it too. Cheap: one listing, stopped at the first sign; False for a folder that
+    cannot be listed (``lost+found`` to a user)."""
+    try:
+        with os.scandir(folder) as entries:
+            for e in entries:
+                name = e.name.lower()
+                if name.startswith("."):
+                    continue
+                if name in ("left", "right"):
+                    if e.is_dir():
+                        return True
+                    continue
+                stem, ext = os.path.splitext(name)
+                if ext in IMAGE_EXTS and (left_only or stem.endswith(("_left", "_right"))):
+                    return True
+    except OSError:
         return False
-    if _folder(folder, "left").is_dir() or _folder(folder, "right").is_dir():
-        return True
-    images = _images_in(folder)
-    return bool(images) if left_only else any(s.lower().endswith(("_left", "_right")) for s in images)
+    return False
 
 
 def row_folders(root: Path, left_only: bool = False, out: Path | None = None) -> list[Path] | None:
-    """The frame folders a data drive's folder stands for: the subfolders (by name, hidden ones left
-    out) that :func:`holds_frames`, when ``root`` holds no frames itself; None otherwise, and when
-    no subfolder does. ``out``, a run's output folder inside ``root``, is never one of them.
+    """The frame folders a data drive's folder stands for: the subfolders (by name; hidden ones,
+    :data:`NOT_ROWS` and a second link to one already taken left out) that :func:`holds_frames`,
+    when ``root`` holds no frames itself; None otherwise, and when no subfolder does. ``out``, a
+    run's output folder inside ``root``, is never one of them.
+
     A folder of photos that a ``left_only`` run takes as frames is not a drive, whatever folders of
     images it holds beside them; but PhenoError when it also holds stereo row folders (``left/``):
     which is meant?"""
     root = Path(root)
-    if not root.is_dir() or holds_frames(root, left_only=False):
+    if not root.is_dir() or holds_frames(root):
         return None
     skip = Path(out).resolve() if out is not None else None
-    rows = [p for p in sorted(root.iterdir()) if not p.name.startswith(".") and p.is_dir()
-            and p.resolve() != skip and holds_frames(p, left_only)]
-    if left_only and rows and _images_in(root):
+    rows, seen = [], set()
+    for p in sorted(root.iterdir()):
+        if p.name.startswith(".") or p.name.lower() in NOT_ROWS or not holds_frames(p, left_only):
+            continue
+        real = p.resolve()
+        if real != skip and real not in seen:
+            rows.append(p)
+            seen.add(real)
+    loose = _images_in(root) if left_only and rows else {}
+    if loose:
         stereo = [p for p in rows if holds_frames(p)]
         if stereo:
-            raise PhenoError(root, f"holds {len(_images_in(root))} image(s) and {len(stereo)} folder(s) of stereo "
-                                   f"frames ({', '.join(p.name for p in stereo[:3])}{', …' if len(stereo) > 3 else ''}): "
+            raise PhenoError(root, f"holds {len(loose)} image(s) and {len(stereo)} folder(s) of stereo frames "
+                                   f"({', '.join(p.name for p in stereo[:3])}{', …' if len(stereo) > 3 else ''}): "
                                    "give one of the folders, or move the loose images into one")
         return None
     return rows or None

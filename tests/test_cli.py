@@ -933,7 +933,7 @@ def test_a_folder_of_row_folders_runs_each_into_its_own_out_and_records_the_bad_
     r = invoke("width", drive, "-d", coco, "-o", out, "-q")
     assert r.exit_code == 1, r.output
     assert "2 of 3 folder(s) processed" in r.output
-    assert sorted(p.name for p in out.iterdir()) == ["failures.csv", "row_a", "row_b"]
+    assert sorted(p.name for p in out.iterdir()) == [".phenocli", "failures.csv", "row_a", "row_b"]
     for row in ("row_a", "row_b"):
         stalks = pd.read_csv(out / row / "stalks.csv")
         assert len(stalks) == 3 and stalks["width_mm"].to_numpy() == pytest.approx(20.0, abs=1.0)
@@ -1043,3 +1043,61 @@ def test_detect_on_a_folder_of_photos_with_a_folder_of_rejects_runs_the_photos(t
     shutil.copy(tmp_path / "src" / "left" / "f2.png", photos / "rejected" / "p9.png")
     r = invoke("detect", photos, "-o", tmp_path / "out", "-q", "--dry-run")
     assert r.exit_code == 0 and "2 frame(s)" in r.output and "folder " not in r.output, r.output
+
+
+def test_a_single_run_refuses_a_batch_out_even_after_a_clean_batch(tmp_path):
+    drive, out = tmp_path / "drive", tmp_path / "out"
+    coco = write_input_folder(drive / "row_a")
+    assert invoke("width", drive, "-d", coco, "-o", out, "-q").exit_code == 0
+    assert not (out / "failures.csv").exists()
+    r = invoke("width", drive / "row_a", "-d", coco, "-o", out, "-q")
+    assert r.exit_code == 2 and "holds a batch's runs" in r.output, r.output
+    assert invoke("width", drive, "-d", coco, "-o", out, "-q").exit_code == 0    # the batch still reruns
+
+
+def test_a_drive_shares_its_calibration_and_passes_over_its_own_folders(tmp_path):
+    drive, out = tmp_path / "drive", tmp_path / "out"
+    coco = write_input_folder(drive / "row_a")
+    write_input_folder(drive / "row_b")
+    shutil.move(drive / "row_a" / "calibration", drive / "calibration")     # one calibration for the rig
+    shutil.rmtree(drive / "row_b" / "calibration")
+    for side in ("left", "right"):                                           # its checkerboard captures
+        (drive / "calibration" / side).mkdir()
+        shutil.copy(drive / "row_b" / side / "f0.png", drive / "calibration" / side / "board0.png")
+    (drive / "failures.csv").mkdir()                                          # a name of the batch's own
+    os.symlink(drive / "row_b", drive / "row_b_link")                         # the same row twice
+    r = invoke("width", drive, "-d", coco, "-o", out, "-q")
+    assert r.exit_code == 0, r.output
+    assert "2 of 2 folder(s) processed" in r.output
+    assert sorted(p.name for p in out.iterdir()) == [".phenocli", "row_a", "row_b"]
+    for row in ("row_a", "row_b"):
+        stalks = pd.read_csv(out / row / "stalks.csv")
+        assert stalks["width_mm"].to_numpy() == pytest.approx(20.0, abs=1.0)
+        assert json.loads((out / row / "run.json").read_text())["calibration"]["files"] == \
+            [str(drive / "calibration" / "calib.yaml")]
+
+
+def test_an_unreadable_subfolder_is_no_row(tmp_path, monkeypatch):
+    import phenocli.inputs as inputs
+    drive = tmp_path / "drive"
+    write_input_folder(drive / "row_a")
+    (drive / "lost+found").mkdir()
+    real = os.scandir
+
+    def scandir(path):
+        if Path(path).name == "lost+found":
+            raise PermissionError(13, "Permission denied", str(path))
+        return real(path)
+    monkeypatch.setattr(inputs.os, "scandir", scandir)
+    assert inputs.row_folders(drive) == [drive / "row_a"]
+
+
+def test_frame_folders_beside_bags_with_loose_images_do_not_stop_the_bags(tmp_path):
+    from phenocli.bags.writer import write_stereo_bag
+    from test_bags import cameras, frames
+    drive = tmp_path / "drive"
+    write_input_folder(drive / "row_7")
+    write_stereo_bag(drive / "a.bag", frames(1), cameras=cameras())
+    shutil.copy(drive / "row_7" / "left" / "f0.png", drive / "cover.png")
+    r = invoke("detect", drive, "-o", tmp_path / "out", "-q", "--dry-run")
+    assert r.exit_code == 0 and f"bag {drive / 'a.bag'}" in r.output, r.output

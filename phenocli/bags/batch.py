@@ -12,11 +12,11 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
-import pandas as pd
 
 from ..atomic import check_out_folder
+from ..batch import check_batch_out
 from ..errors import PhenoError
-from ..reports import atomic_write_csv, check_out_is_a_runs
+from ..reports import check_out_is_a_runs
 from .extract import ExtractOptions, ExtractResult, extract
 from .reader import BAG_SUFFIXES, is_bag
 
@@ -77,26 +77,6 @@ def check_out(out: Path, single: bool, probe: bool = True) -> None:
         check_batch_out(out, probe=probe)
 
 
-BATCH_FAILURES = ["source", "stage", "problem"]
-
-
-def check_batch_out(out: Path, probe: bool = True) -> None:
-    """PhenoError naming ``out`` when it cannot be a batch's (bags' or row folders') runs: a file, or a folder whose
-    failures.csv a batch did not write (a batch replaces it, or removes it when nothing fails).
-    ``probe``: also make sure the folder can be written (not for a dry run, which writes nothing)."""
-    check_out_folder(out, probe=probe)
-    f = Path(out) / "failures.csv"
-    if f.is_file():
-        try:
-            with open(f, errors="replace") as fh:
-                header = fh.readline().rstrip("\r\n")
-        except OSError:
-            header = ""
-        if header != ",".join(BATCH_FAILURES):
-            raise PhenoError(f, "is not the failures.csv of a batch (a folder of bags or of row folders: source, "
-                                "stage, problem), and a run would replace it: give another --out")
-
-
 def prepare_bags(bags: list[Path], out: Path, opts: ExtractOptions, single: bool,
                  log: Callable[[str], None], needs_calibration: bool = True) -> list[BagRun]:
     """Extract every bag; a bag that fails is kept with its problem (PhenoError when it is the only one).
@@ -132,17 +112,6 @@ def prepare_bags(bags: list[Path], out: Path, opts: ExtractOptions, single: bool
             log(f"phenocli: {warning}")
         runs.append(BagRun(bag, run_out, run_out / "frames", res, None, warning, damage))
     return runs
-
-
-def write_batch_failures(out: Path, rows: list[tuple[str, str, str]]) -> Path | None:
-    """OUT/failures.csv (source, stage, problem) for a folder of bags; None (and no stale file) when nothing failed."""
-    path = out / "failures.csv"
-    if not rows:
-        if path.exists():
-            path.unlink()
-        return None
-    atomic_write_csv(pd.DataFrame(rows, columns=BATCH_FAILURES), path)
-    return path
 
 
 def dry_run_lines(bags: list[Path], out: Path, opts: ExtractOptions, single: bool) -> list[str]:

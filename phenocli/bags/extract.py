@@ -49,6 +49,7 @@ PAIR_WINDOW_NS = 2_000_000_000      # an image waits this long (record time) for
 # an earlier extraction. 2: positions can be read at record times (choose_clock).
 EXTRACTION = 2
 PEEK_IMAGES = 20                    # images whose stamps choose the clock positions are read on
+PEEK_TRIES = 1000                   # ... among this many messages, decodable or not
 
 
 @dataclass
@@ -273,7 +274,7 @@ def _camera_infos(bag: Bag, topics: dict[str, str | None], notes: list[str] | No
     return {**first, **found}
 
 
-def _read_track(bag: Bag, source: str, topic: str, base_frame: str | None, notes: list[str] | None = None):
+def _read_tracks(bag: Bag, source: str, topic: str, base_frame: str | None, notes: list[str] | None = None):
     """(the Track of one position topic at its header stamps, the same samples at their record
     times), built from compact arrays as messages are decoded (memory: a few numbers per message,
     not the messages). A message that does not decode is skipped, and its topic added to ``notes``
@@ -316,10 +317,9 @@ def _read_track(bag: Bag, source: str, topic: str, base_frame: str | None, notes
 
 
 def _track(bag: Bag, opts: ExtractOptions, res: ExtractResult):
-    """:func:`_read_track`'s (Track at header stamps, at record times) and the source, or
-    (None, 'none'):
-    the first source the bag has (auto) that gives two usable samples, each read only when the ones
-    before it failed."""
+    """:func:`_read_tracks`'s (Track at header stamps, at record times) and the source, or
+    (None, 'none'): the first source the bag has (auto) that gives two usable samples, each read
+    only when the ones before it failed."""
     info = bag.info
     topics = {"navsat": tp.first_of(info, tp.NAVSAT), "odometry": tp.first_of(info, tp.ODOMETRY),
               "tf": "/tf" if info.topics.get("/tf") and info.topics["/tf"].count != 0
@@ -330,7 +330,7 @@ def _track(bag: Bag, opts: ExtractOptions, res: ExtractResult):
             continue
         bad: list[str] = []
         try:
-            tracks = _read_track(bag, source, topics[source], opts.base_frame, bad)
+            tracks = _read_tracks(bag, source, topics[source], opts.base_frame, bad)
         except pos.PositionError as exc:
             res.notes.append(f"{source}: {exc}")
             continue
@@ -352,10 +352,12 @@ def _track(bag: Bag, opts: ExtractOptions, res: ExtractResult):
 
 def _image_times(bag: Bag, topic: str, lo: int | None, hi: int | None) -> tuple[np.ndarray, np.ndarray]:
     """(header stamps, record times), int64 ns, of the first PEEK_IMAGES images of ``topic`` in the
-    window that decode: enough to tell a camera clock that never ran or runs apart from one on the
-    robot's time."""
+    window that decode, of at most PEEK_TRIES: enough to tell a camera clock that never ran or runs
+    apart from one on the robot's time."""
     header, record = [], []
-    for m in bag.messages([topic], lo, hi):
+    for k, m in enumerate(bag.messages([topic], lo, hi)):
+        if k >= PEEK_TRIES:
+            break
         try:
             msg = bag.decode(m)
         except PhenoError:

@@ -65,8 +65,11 @@ def is_bag(path: Path) -> bool:
     """True for paths this module opens: .bag, .bag.active, .mcap, .db3, or a folder with metadata.yaml."""
     path = Path(path)
     name = path.name.lower()
-    if path.is_dir():
-        return (path / "metadata.yaml").is_file()
+    try:
+        if path.is_dir():
+            return (path / "metadata.yaml").is_file()
+    except OSError:         # a folder that cannot be read (lost+found to a user) is no bag
+        return False
     return name.endswith(BAG_SUFFIXES)
 
 

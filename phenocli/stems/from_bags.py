@@ -14,7 +14,8 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from ..bags.batch import bag_inputs, check_out, extraction_losses, run_names, write_batch_failures
+from ..bags.batch import bag_inputs, check_out, extraction_losses, run_names
+from ..batch import write_batch_failures
 from ..bags.camera import extract_camera
 from ..bags.extract import ExtractOptions
 from ..errors import PhenoError
