@@ -170,6 +170,9 @@ def test_a_folder_of_bags_runs_each_and_records_the_bad_one(tmp_path):
     failed = pd.read_csv(out / "failures.csv")
     assert failed["source"].tolist() == [str(drives / "broken.bag")] and failed["stage"].tolist() == ["extract"]
     assert "2 of 3 bag(s) processed" in r.output
+    r = run(drives / "row1.bag", "--out", out, "--method", "dem")        # one bag into the batch's OUT
+    assert r.exit_code == 2 and "holds a batch's runs" in r.output, r.output
+    assert (out / "row1" / "masks").is_dir() and not (out / "masks").exists()
     (drives / "row1.bag").unlink()
     (drives / "row2.bag").unlink()
     r = run(drives, "--out", tmp_path / "none", "--method", "dem")
