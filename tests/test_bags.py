@@ -1050,6 +1050,19 @@ def test_frame_folders_beside_bags_are_named_as_not_run(tmp_path):
     assert f"bag {drives / 'a.bag'}" in r.output
 
 
+def test_one_bag_into_a_batch_out_is_refused_in_a_dry_run_too(tmp_path):
+    drives = tmp_path / "drives"
+    drives.mkdir()
+    write_stereo_bag(drives / "a.bag", frames(1), cameras=cameras())
+    write_stereo_bag(drives / "b.bag", frames(1, seed=1), cameras=cameras())
+    out = tmp_path / "o"
+    assert CliRunner().invoke(app, ["disparity", str(drives), "--out", str(out), "-q"]).exit_code == 0
+    for dry in ([], ["--dry-run"]):
+        r = CliRunner().invoke(app, ["disparity", str(drives / "a.bag"), "--out", str(out), "-q", *dry])
+        assert r.exit_code == 2 and "holds a batch's runs" in r.output, r.output
+    assert not (out / "frames").exists()
+
+
 def test_a_stray_frame_of_any_readable_extension_is_removed_with_the_unselected(tmp_path):
     bag, out = _extracted(tmp_path, 4)
     for side in ("left", "right"):

@@ -14,7 +14,7 @@ from pathlib import Path
 
 
 from ..atomic import check_out_folder
-from ..batch import check_batch_out
+from ..batch import check_batch_out, is_batch_out
 from ..errors import PhenoError
 from ..reports import check_out_is_a_runs
 from .extract import ExtractOptions, ExtractResult, extract
@@ -73,6 +73,9 @@ def check_out(out: Path, single: bool, probe: bool = True) -> None:
     (:func:`check_batch_out`); ``probe``: also make sure it can be written (not for a dry run)."""
     if single:
         check_out_folder(out, probe=probe)
+        if is_batch_out(out):
+            raise PhenoError(out, "holds a batch's runs (OUT/NAME for each folder or bag): give one of those, or "
+                                  "another --out")
     else:
         check_batch_out(out, probe=probe)
 
