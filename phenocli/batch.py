@@ -31,6 +31,13 @@ def is_batch_out(out: Path) -> bool:
     return (Path(out) / BATCH_MARKER).is_file()
 
 
+def refuse_batch_out(out: Path) -> None:
+    """PhenoError when ``out`` is a batch's OUT, which a single run must not write into."""
+    if is_batch_out(out):
+        raise PhenoError(out, "holds a batch's runs (OUT/NAME for each folder or bag): give one of those, or "
+                              "another --out")
+
+
 def check_batch_out(out: Path, probe: bool = True) -> None:
     """PhenoError naming ``out`` when it cannot be a batch's OUT: a file, or a folder whose
     failures.csv a batch did not write (a batch replaces it, or removes it when nothing fails).

@@ -74,7 +74,7 @@ def _run(pipeline_ref: str, input: Path, out: Path, calib, detections, sets, for
     """Run a pipeline on a frame folder, on each frame folder of a drive, or on each bag an input
     stands for (extracted first)."""
     from .bags.batch import bag_inputs, check_out, dry_run_lines, prepare_bags
-    from .batch import BatchItem, begin_batch, run_batch
+    from .batch import BatchItem, run_batch
     from .inputs import row_folders
     from .pipeline import load_pipeline, parse_override
     err = lambda t: typer.echo(t, err=True)     # noqa: E731
@@ -113,22 +113,17 @@ def _run(pipeline_ref: str, input: Path, out: Path, calib, detections, sets, for
                 check_out(out, single, probe=False)
                 typer.echo("\n".join(dry_run_lines(bags, out, bag_opts, single)))
                 return
-            if not single:
-                begin_batch(out, "bags")
             runs = prepare_bags(bags, out, bag_opts, single, err, needs_calibration=pipeline.reads_depth)
-            if single:
-                r = runs[0]
-                code = _run_folder(pipeline, r.frames, r.out, None, detections, force, False, overlays, quiet,
-                                   exit=False, source_problems=[(str(r.bag), r.damage)] if r.damage else [],
-                                   label=label)
-                if code or r.warning:
-                    raise typer.Exit(max(code, EXIT_FAILED_FRAMES))
-                return
 
             def run_bag(r):
                 return lambda: _run_folder(pipeline, r.frames, r.out, None, detections, force, False, overlays, quiet,
                                            exit=False, source_problems=[(str(r.bag), r.damage)] if r.damage else [],
                                            label=label)
+            if single:
+                code = run_bag(runs[0])()
+                if code or runs[0].warning:
+                    raise typer.Exit(max(code, EXIT_FAILED_FRAMES))
+                return
             items = [BatchItem(r.bag, r.out, None if r.frames is None else run_bag(r), r.problem or "no frames",
                                r.warning) for r in runs]
             noun = "bag"

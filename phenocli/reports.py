@@ -14,7 +14,6 @@ import pandas as pd
 
 from . import __version__
 from .atomic import atomic_write_bytes, refuse_unowned
-from .errors import PhenoError
 
 # what a pipeline run writes, replaces or removes in OUT: only in a folder that is a run's
 RUN_STATE = ".phenocli/state.json"
@@ -27,10 +26,8 @@ def check_out_is_a_runs(out: Path) -> None:
     per-frame folders) is absent or was written by phenocli, whose state file (RUN_STATE) marks the
     folder as a run's: another frame folder's frames.csv, or a truth folder's stalks.csv, are never
     overwritten; nor is a batch's OUT, which holds runs rather than being one."""
-    from .batch import is_batch_out
-    if is_batch_out(out):
-        raise PhenoError(out, "holds a batch's runs (OUT/NAME for each folder or bag): give one of those, or "
-                              "another --out")
+    from .batch import refuse_batch_out
+    refuse_batch_out(out)
     refuse_unowned(out, RUN_STATE, OWNED_FILES, OWNED_FOLDERS,
                    "not written by a phenocli run into this folder (no .phenocli/state.json), and the run would "
                    "replace or remove it: give another --out",

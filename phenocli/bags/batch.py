@@ -14,7 +14,7 @@ from pathlib import Path
 
 
 from ..atomic import check_out_folder
-from ..batch import check_batch_out, is_batch_out
+from ..batch import begin_batch, check_batch_out, refuse_batch_out
 from ..errors import PhenoError
 from ..reports import check_out_is_a_runs
 from .extract import ExtractOptions, ExtractResult, extract
@@ -73,11 +73,17 @@ def check_out(out: Path, single: bool, probe: bool = True) -> None:
     (:func:`check_batch_out`); ``probe``: also make sure it can be written (not for a dry run)."""
     if single:
         check_out_folder(out, probe=probe)
-        if is_batch_out(out):
-            raise PhenoError(out, "holds a batch's runs (OUT/NAME for each folder or bag): give one of those, or "
-                                  "another --out")
+        refuse_batch_out(out)
     else:
         check_batch_out(out, probe=probe)
+
+
+def claim_bags_out(out: Path, single: bool) -> None:
+    """:func:`check_out` before a run writes: a folder of bags' OUT is also marked as a batch's."""
+    if single:
+        check_out(out, True)
+    else:
+        begin_batch(out, "bags")
 
 
 def prepare_bags(bags: list[Path], out: Path, opts: ExtractOptions, single: bool,
@@ -88,7 +94,7 @@ def prepare_bags(bags: list[Path], out: Path, opts: ExtractOptions, single: bool
     pipeline that reads depth (``needs_calibration``); detect and segment take its frames as they are.
     """
     runs = []
-    check_out(out, single)
+    claim_bags_out(out, single)
     for bag, name in zip(bags, run_names(bags)):
         run_out = out if single else out / name
         try:

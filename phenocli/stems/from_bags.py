@@ -14,8 +14,8 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from ..bags.batch import bag_inputs, check_out, extraction_losses, run_names
-from ..batch import begin_batch, write_batch_failures
+from ..bags.batch import bag_inputs, claim_bags_out, extraction_losses, run_names
+from ..batch import write_batch_failures
 from ..bags.camera import extract_camera
 from ..bags.extract import ExtractOptions
 from ..errors import PhenoError
@@ -69,9 +69,7 @@ def run_stems_on_bags(bags: list[Path], single: bool, out: Path, opts: ExtractOp
     """
     if errs := opts.check():
         raise PhenoError(None, "; ".join(errs))
-    check_out(out, single)
-    if not single:
-        begin_batch(out, "bags")
+    claim_bags_out(out, single)
     res = BagsStemsResult(single=single)
     batch_rows: list[tuple[str, str, str]] = []
     for bag, name in zip(bags, run_names(bags)):

@@ -196,9 +196,8 @@ def _check_ours(out: Path) -> None:
     marks the folder as its own: a labelled dataset's masks/ (as ``phenocli stems-synth`` writes),
     another run's frames/ or another tool's run.json are never overwritten or removed; nor is a
     batch's OUT, which holds runs rather than being one."""
-    from ..batch import is_batch_out
-    if is_batch_out(out):
-        raise PhenoError(out, "holds a batch's runs (OUT/NAME for each bag): give one of those, or another --out")
+    from ..batch import refuse_batch_out
+    refuse_batch_out(out)
     refuse_unowned(out, STATE, ("run.json", "stems.csv", "metrics.csv", "failures.csv"), ("masks", "overlays", "frames"),
                    "not written by phenocli stems (--out has no .phenocli/stems_state.json), and a run would "
                    "replace it: give another --out",
