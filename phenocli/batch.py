@@ -1,10 +1,12 @@
 """Many inputs into one OUT: a drive of row folders, or a folder of bags, each input run into OUT/NAME.
 
 A batch's OUT holds its runs' folders, ``.phenocli/batch.json`` (written before the first run, so a
-single run refuses the folder even after a clean batch) and ``failures.csv`` (``source, stage,
+single run refuses the folder even after a clean batch), ``failures.csv`` (``source, stage,
 problem``): each input that could not be run, or whose run lost frames, naming that run's own
-failures.csv. One bad input is recorded and the others go on; nothing the batch writes goes
-anywhere but OUT.
+failures.csv; ``traits.csv``, every run's traits in one long table (``run, plot_id, trait,
+value, unit``; run is the run's folder in OUT), and ``batch.json``, the provenance of the runs it
+combines (each one's source, run.json sha256, weights and calibration sha256). One bad input is
+recorded and the others go on; nothing the batch writes goes anywhere but OUT.
 """
 
 from __future__ import annotations
@@ -19,11 +21,13 @@ import pandas as pd
 from . import __version__
 from .atomic import atomic_write_bytes, check_out_folder
 from .errors import EXIT_BAD_INPUT, EXIT_FAILED_FRAMES, PhenoError
+from .reports import atomic_write_csv, atomic_write_json, provenance
+from .traits import BATCH_TRAIT_COLUMNS, combine_traits, read_traits, run_provenance
 
 BATCH_FAILURES = ["source", "stage", "problem"]
 BATCH_MARKER = ".phenocli/batch.json"
-# an input's run goes to OUT/NAME: these names are the batch's own
-RESERVED_NAMES = frozenset({"failures.csv", ".phenocli"})
+BATCH_TRAITS = "traits.csv"
+BATCH_PROVENANCE = "batch.json"
 
 
 def is_batch_out(out: Path) -> bool:
@@ -43,16 +47,23 @@ def check_batch_out(out: Path, probe: bool = True) -> None:
     failures.csv a batch did not write (a batch replaces it, or removes it when nothing fails).
     ``probe``: also make sure the folder can be written (not for a dry run, which writes nothing)."""
     check_out_folder(out, probe=probe)
-    f = Path(out) / "failures.csv"
-    if f.is_file():
-        try:
-            with open(f, errors="replace") as fh:
-                header = fh.readline().rstrip("\r\n")
-        except OSError:
-            header = ""
-        if header != ",".join(BATCH_FAILURES):
-            raise PhenoError(f, "is not the failures.csv of a batch (a folder of bags or of row folders: source, "
-                                "stage, problem), and a run would replace it: give another --out")
+    for name, columns in (("failures.csv", BATCH_FAILURES), (BATCH_TRAITS, BATCH_TRAIT_COLUMNS)):
+        f = Path(out) / name
+        if f.is_file() and _header(f) != ",".join(columns):
+            raise PhenoError(f, f"is not the {name} of a batch (a folder of bags or of row folders: "
+                                f"{', '.join(columns)}), and a run would replace it: give another --out")
+    f = Path(out) / BATCH_PROVENANCE
+    if f.exists() and not is_batch_out(out):
+        raise PhenoError(f, "was not written by a phenocli batch into this folder (no .phenocli/batch.json), and a "
+                            "run would replace it: give another --out")
+
+
+def _header(path: Path) -> str:
+    try:
+        with open(path, errors="replace") as fh:
+            return fh.readline().rstrip("\r\n")
+    except OSError:
+        return ""
 
 
 def begin_batch(out: Path, kind: str) -> None:
@@ -64,7 +75,6 @@ def begin_batch(out: Path, kind: str) -> None:
 
 def write_batch_failures(out: Path, rows: list[tuple[str, str, str]]) -> Path | None:
     """OUT/failures.csv (source, stage, problem) of a batch; None (and no stale file) when nothing failed."""
-    from .reports import atomic_write_csv
     path = Path(out) / "failures.csv"
     if not rows:
         if path.exists():
@@ -72,6 +82,36 @@ def write_batch_failures(out: Path, rows: list[tuple[str, str, str]]) -> Path | 
         return None
     atomic_write_csv(pd.DataFrame(rows, columns=BATCH_FAILURES), path)
     return path
+
+
+def write_batch_traits(out: Path, ran: list[BatchItem], config: dict, err: Callable[[str], None]) -> Path | None:
+    """OUT/traits.csv: the traits.csv of each run in ``ran`` (those this batch ran; in order), with
+    the run's folder name as ``run``; and OUT/batch.json, their provenance (``config``: what the
+    batch ran). None (and no stale
+    traits.csv) when no run wrote traits (a detect batch, or no positions). A run's traits.csv that
+    cannot be read is said on ``err`` and left out; its own folder still holds it."""
+    runs, prov = [], []
+    for it in ran:
+        path = Path(it.out) / "traits.csv"
+        prov.append({"source": str(it.source), "out": it.out.name, **run_provenance(it.out),
+                     "traits": path.is_file()})
+        if not path.is_file():
+            continue
+        try:
+            runs.append((it.out.name, read_traits(path)))
+        except (OSError, ValueError) as exc:
+            err(f"phenocli: {path}: cannot be read ({exc}): left out of {Path(out) / BATCH_TRAITS}")
+            prov[-1]["traits"] = False
+    record = provenance(config=config, calibration=None, inputs={"runs": prov})
+    for key in ("calibration", "weights"):     # each run's own are in its entry: the batch used none
+        record.pop(key)
+    atomic_write_json(record, Path(out) / BATCH_PROVENANCE)
+    target = Path(out) / BATCH_TRAITS
+    if not runs:
+        target.unlink(missing_ok=True)
+        return None
+    atomic_write_csv(combine_traits(runs), target)
+    return target
 
 
 def lost_frames(run_out: Path) -> str | None:
@@ -106,7 +146,8 @@ def run_batch(items: list[BatchItem], out: Path, stage: str, noun: str,
     2 when none ran (bad input, as for one). ``stage`` names the pipeline in the records, ``noun``
     the items in the summary line."""
     failed: list[tuple[str, str, str]] = []
-    worst = processed = 0
+    ran: list[BatchItem] = []
+    worst = 0
     for it in items:
         if it.run is None:
             failed.append((str(it.source), it.stage, it.problem or "not run"))
@@ -121,12 +162,15 @@ def run_batch(items: list[BatchItem], out: Path, stage: str, noun: str,
             err(f"phenocli: {exc} (skipped)")
             continue
         worst = max(worst, code)
-        processed += 1
+        ran.append(it)
         if code and (lost := lost_frames(it.out)):
             failed.append((str(it.source), stage, lost))
     path = write_batch_failures(out, failed)
-    echo(f"{processed} of {len(items)} {noun}(s) processed → {out}")
+    traits = write_batch_traits(out, ran, {"batch_of": f"{noun}s", "pipeline": stage}, err)
+    echo(f"{len(ran)} of {len(items)} {noun}(s) processed → {out}")
+    if traits is not None:
+        echo(f"  wrote {traits}")
     if path is not None:
         err(f"  {len(failed)} problem(s) recorded in {path}")
-        worst = max(worst, EXIT_FAILED_FRAMES if processed else EXIT_BAD_INPUT)
+        worst = max(worst, EXIT_FAILED_FRAMES if ran else EXIT_BAD_INPUT)
     return worst

@@ -48,7 +48,7 @@ Rotate90Opt = typer.Option(False, "--rotate90", help="Detect on images turned 90
 ConfigOpt = typer.Option(None, "--config", "-c", help="Pipeline file to use instead of the shipped one.")
 SetOpt = typer.Option(None, "--set", help="Override a parameter: STAGE.PARAM=VALUE (repeatable).")
 ForceOpt = typer.Option(False, "--force", help="Redo frames whose outputs already exist.")
-DryOpt = typer.Option(False, "--dry-run", help="List what would be processed and what is skipped, then stop.")
+DryOpt = typer.Option(False, "--dry-run", help="List what would be processed and what is skipped, then stop (exit 1 where frames would fail).")
 OverlayOpt = typer.Option(False, "--overlays", help="Write OUT/overlays/NAME.png showing boxes, masks and widths.")
 QuietOpt = typer.Option(False, "--quiet", "-q", help="No progress bar.")
 LeftOpt = typer.Option(None, "--left", help="Bags: left image topic (default: found from the topic names).")
@@ -111,7 +111,10 @@ def _run(pipeline_ref: str, input: Path, out: Path, calib, detections, sets, for
                         f"(e.g. {beside[0].name}): give each as INPUT")
             if dry_run:
                 check_out(out, single, probe=False)
-                typer.echo("\n".join(dry_run_lines(bags, out, bag_opts, single)))
+                plan = dry_run_lines(bags, out, bag_opts, single)
+                typer.echo("\n".join(plan.lines))
+                if plan.exit_code:
+                    raise typer.Exit(plan.exit_code)
                 return
             runs = prepare_bags(bags, out, bag_opts, single, err, needs_calibration=pipeline.reads_depth)
 
@@ -138,7 +141,8 @@ def _row_items(pipeline, drive: Path, rows: list[Path], out: Path, calib, detect
                quiet, label: str | None):
     """The batch items of a drive's row folders, each run into ``OUT/NAME`` with the drive's
     ``calibration/`` where it has none of its own and no --calib is given; None for a dry run,
-    after listing what it would run. PhenoError for an OUT that is the drive or holds frames."""
+    after listing what it would run (exiting as the batch would: 1 when a row would fail or lose
+    frames, 2 when none could be run). PhenoError for an OUT that is the drive or holds frames."""
     from .batch import BatchItem, begin_batch, check_batch_out
     from .inputs import holds_frames
     if out.resolve() == drive.resolve():
@@ -155,14 +159,20 @@ def _row_items(pipeline, drive: Path, rows: list[Path], out: Path, calib, detect
                         and p.name not in names and p.resolve() != out.resolve())
         if others:
             typer.echo(f"passed over (no frames): {', '.join(others)}")
+        worst = ran = 0
         for row in rows:
             typer.echo(f"folder {row} -> {out / row.name}" + (f" (calibration {shared})" if calib_of[row] == shared
                                                               and calib is None else ""))
             try:
-                _run_folder(pipeline, row, out / row.name, calib_of[row], detections, force, True, overlays, quiet,
-                            exit=False, label=label)
+                worst = max(worst, _run_folder(pipeline, row, out / row.name, calib_of[row], detections, force, True,
+                                               overlays, quiet, exit=False, label=label))
+                ran += 1
             except PhenoError as exc:
                 typer.echo(f"phenocli: {exc} (would be skipped)", err=True)
+        if ran < len(rows):
+            worst = EXIT_FAILED_FRAMES if ran else EXIT_BAD_INPUT
+        if worst:
+            raise typer.Exit(worst)
         return None
     begin_batch(out, "folders")
 
@@ -186,8 +196,10 @@ def _run_folder(pipeline, input: Path, out: Path, calib, detections, force, dry_
     else:
         result = run_pipeline(pipeline, opts)
     if dry_run:
-        typer.echo("\n".join(result))
-        return 0
+        typer.echo("\n".join(result.lines))
+        if exit and result.exit_code:
+            raise typer.Exit(result.exit_code)
+        return result.exit_code
     typer.echo(f"{pipeline.name}: {result.done} frame(s) processed, {result.skipped_done} already done, "
                f"{len(result.failures)} failed → {out}")
     for p in result.outputs:

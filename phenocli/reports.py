@@ -17,7 +17,7 @@ from .atomic import atomic_write_bytes, refuse_unowned
 
 # what a pipeline run writes, replaces or removes in OUT: only in a folder that is a run's
 RUN_STATE = ".phenocli/state.json"
-OWNED_FILES = ("stalks.csv", "frames.csv", "plots.csv", "row_stalks.csv", "run.json", "detections.json", "failures.csv")
+OWNED_FILES = ("stalks.csv", "frames.csv", "plots.csv", "row_stalks.csv", "traits.csv", "run.json", "detections.json", "failures.csv")
 OWNED_FOLDERS = ("stalks", "disparity", "detections", "overlays")
 
 

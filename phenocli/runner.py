@@ -24,7 +24,7 @@ from .atomic import Throttled, atomic_write_bytes, check_out_folder
 from .calibration import FORM_NONE, StereoCalibration, load_calibration, no_calibration, unused_calibrations
 from .detections import (IMAGE_SIZES, Detection, boxes_found_on, read_detections, read_frame_detections, write_coco,
                          write_frame_detections)
-from .errors import FrameError, PhenoError
+from .errors import EXIT_FAILED_FRAMES, FrameError, PhenoError
 from .imagefiles import bit_depth, read_raw, stored_size, to_bgr8
 from .inputs import Discovery, Frame, discover, read_frame_positions, read_plots
 from .pipeline import Pipeline
@@ -35,6 +35,7 @@ from .stages import detect as detect_stage
 from .stages import disparity as disparity_stage
 from .stages import segment as segment_stage
 from .stages import width as width_stage
+from .traits import plot_traits
 
 FAILURE_COLUMNS = ["frame", "stage", "file", "problem"]
 STATE_SAVE_S = 5.0   # seconds between saves of OUT/.phenocli/state.json (and the stems' state) during a run
@@ -596,7 +597,9 @@ class Run:
         })
         frames["position_m"] = frames["frame"].map(self.positions).astype(float)
         res = count_stage.count(stalks, frames, self.plots, self.calib.fx, self.calib.cx, self.calib.baseline_m, params)
-        for name in ("frames", "row_stalks", "plots"):
+        if "plots" in res:
+            res["traits"] = plot_traits(res["plots"])
+        for name in COUNT_REPORTS:
             path = self.out / f"{name}.csv"
             if name in res:
                 atomic_write_csv(res[name], path)
@@ -663,7 +666,7 @@ class Run:
             self._aggregate()
         # the reports in OUT describe this run only: those of stages it does not have are gone
         if self.pipeline.params("count") is None:
-            for name in ("frames", "row_stalks", "plots"):
+            for name in COUNT_REPORTS:
                 (self.out / f"{name}.csv").unlink(missing_ok=True)
         if self.pipeline.params("width") is None:
             (self.out / "stalks.csv").unlink(missing_ok=True)
@@ -730,10 +733,11 @@ class Run:
             return "disparity cached by an earlier run (used if made from these images and calibration)"
         return "no disparity: will fail (no disparity/ or depth/ file, and no disparity stage)"
 
-    def dry_run_lines(self) -> list[str]:
+    def dry_run(self) -> DryRun:
         cal = ("no calibration (images as they are)" if self.calib.form == FORM_NONE else
                f"calibration {self.calib.form} ({', '.join(map(str, self.calib.files))})")
         lines = [f"input {self.disc.root}: {len(self.disc.frames)} frame(s), {cal}"]
+        failing = 0
         self.state = self._load_state()
         per_frame = [n for n, _ in self.pipeline.stages if n in PER_FRAME]
         for f in self.disc.frames:
@@ -743,6 +747,7 @@ class Run:
             dets = "" if self.detections is None else f"{len(self.detections.get(f.name, []))} detection(s)"
             if self.det_sizes is not None and f.name not in self.det_sizes:
                 dets = "not in the detections file's images: will fail"
+            failing += not done and ("will fail" in src or "will fail" in dets)
             # after a settings change: which stages' outputs stay (a new width height keeps the masks)
             # (the disparity's and a detections file's own source are said beside)
             kept = [n for n in per_frame if n in finished and n != "disparity"
@@ -753,13 +758,25 @@ class Run:
             lines.append(f"  {'skip (done)' if done else 'process'}  {f.name}" + (f"  [{what}]" if what else ""))
         for s in self.disc.skipped:
             lines.append(f"  skip  {s.path}: {s.reason}")
-        return lines
+        # as the run's exit code would be: a cron job's dry run tells failing frames from a clean night
+        foreseen = failing or self.disc.skipped or self.opts.source_problems
+        return DryRun(lines, EXIT_FAILED_FRAMES if foreseen else 0)
+
+
+@dataclass
+class DryRun:
+    """What a run would do (``lines``, for a person) and the exit code it foresees: 1 when frames
+    would fail or inputs be skipped, as far as can be told without reading the images, else 0."""
+
+    lines: list[str]
+    exit_code: int
 
 
 PER_FRAME = ("disparity", "detect", "segment", "width")  # in order; count works on the whole run
+COUNT_REPORTS = ("frames", "row_stalks", "plots", "traits")   # OUT/NAME.csv of the count stage
 
 
-def run_pipeline(pipeline: Pipeline, opts: RunOptions) -> RunResult | list[str]:
+def run_pipeline(pipeline: Pipeline, opts: RunOptions) -> RunResult | DryRun:
     """Run ``pipeline`` on ``opts.input``; with ``dry_run`` return what would be done instead.
 
     Fatal problems (no frames, bad calibration, bad detections file) raise PhenoError before any work;
@@ -767,5 +784,5 @@ def run_pipeline(pipeline: Pipeline, opts: RunOptions) -> RunResult | list[str]:
     """
     run = Run(pipeline, opts)
     if opts.dry_run:
-        return run.dry_run_lines()
+        return run.dry_run()
     return run.execute()

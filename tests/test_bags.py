@@ -270,6 +270,8 @@ def test_a_folder_of_bags_goes_past_a_bad_one(tmp_path):
     for i in range(2):
         write_stereo_bag(drives / f"row{i}.bag", frames(2, seed=i), storage="ros1", cameras=cameras())
     (drives / "broken.bag").write_bytes(b"#ROSBAG V2.0\n" + b"\x00" * 40)
+    dry = CliRunner().invoke(app, ["disparity", str(drives), "--out", str(tmp_path / "out"), "-q", "--dry-run"])
+    assert dry.exit_code == 1 and f"bag {drives / 'broken.bag'}: skipped" in dry.output, dry.output
     result = CliRunner().invoke(app, ["disparity", str(drives), "--out", str(tmp_path / "out"), "-q"])
     assert result.exit_code == 1, result.output
     for i in range(2):
@@ -516,6 +518,8 @@ def test_a_folder_of_bags_none_of_which_runs_is_bad_input(tmp_path):
     drives.mkdir()
     for name in ("a.bag", "b.bag"):
         _write(drives / name, "ros1", [("/cam/left/camera_info", "info", cameras()[0], T0)])   # no images
+    r = CliRunner().invoke(app, ["disparity", str(drives), "--out", str(tmp_path / "out"), "-q", "--dry-run"])
+    assert r.exit_code == 2 and r.output.count(": skipped: ") == 2, r.output
     r = CliRunner().invoke(app, ["disparity", str(drives), "--out", str(tmp_path / "out"), "-q"])
     assert r.exit_code == 2, r.output
     assert "0 of 2 bag(s) processed" in r.output

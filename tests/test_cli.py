@@ -246,7 +246,7 @@ def test_dry_run_lists_work_and_skips(folder):
     inp, coco, out = folder
     (inp / "left" / "orphan.png").write_bytes(b"x")
     r = invoke("width", inp, "-d", coco, "-o", out, "--dry-run")
-    assert r.exit_code == 0
+    assert r.exit_code == 1, r.output          # as the run's would be: an input is skipped
     assert "process  f0" in r.output and "orphan.png: no right image" in r.output
     assert "f0  [disparity from input, 1 detection(s)]" in r.output
     assert not out.exists()
@@ -254,9 +254,10 @@ def test_dry_run_lists_work_and_skips(folder):
     shutil.rmtree(inp / "disparity")
     nodisp = out.parent / "nodisp.yaml"
     nodisp.write_text("stages:\n  - width: {}\n  - count: {}\n")
+    (inp / "left" / "orphan.png").unlink()
     r = invoke("run", nodisp, inp, "-d", coco, "-o", out, "--dry-run")
-    assert r.exit_code == 0 and "f0  [no disparity: will fail" in r.output
-    # the detect stage reads no disparity: none is mentioned
+    assert r.exit_code == 1 and "f0  [no disparity: will fail" in r.output
+    # the detect stage reads no disparity: none is mentioned, and nothing would fail
     r = invoke("detect", inp, "-o", out, "--dry-run")
     assert r.exit_code == 0 and "disparity" not in r.output.split("\n", 1)[1]
 
@@ -933,7 +934,7 @@ def test_a_folder_of_row_folders_runs_each_into_its_own_out_and_records_the_bad_
     r = invoke("width", drive, "-d", coco, "-o", out, "-q")
     assert r.exit_code == 1, r.output
     assert "2 of 3 folder(s) processed" in r.output
-    assert sorted(p.name for p in out.iterdir()) == [".phenocli", "failures.csv", "row_a", "row_b"]
+    assert sorted(p.name for p in out.iterdir()) == [".phenocli", "batch.json", "failures.csv", "row_a", "row_b", "traits.csv"]
     for row in ("row_a", "row_b"):
         stalks = pd.read_csv(out / row / "stalks.csv")
         assert len(stalks) == 3 and stalks["width_mm"].to_numpy() == pytest.approx(20.0, abs=1.0)
@@ -987,7 +988,9 @@ def test_a_drive_batch_reports_lost_frames_and_broken_rows_in_its_own_failures_c
     shutil.copy(drive / "row_a" / "right" / "f0.png", drive / "row_c" / "right" / "f0.png")
     (drive / "notes").mkdir()
     r = invoke("width", drive, "-d", coco, "-o", out, "-q", "--dry-run")
-    assert r.exit_code == 0 and "passed over (no frames): notes" in r.output, r.output
+    # the left-less row would be skipped (the truncated image is found only by reading it)
+    assert r.exit_code == 1 and "passed over (no frames): notes" in r.output, r.output
+    assert f"{drive / 'row_c'}" in r.output and "(would be skipped)" in r.output
     r = invoke("width", drive, "-d", coco, "-o", out, "-q")
     assert r.exit_code == 1 and "2 of 3 folder(s) processed" in r.output, r.output
     fail = pd.read_csv(out / "failures.csv").set_index("source")
@@ -995,6 +998,22 @@ def test_a_drive_batch_reports_lost_frames_and_broken_rows_in_its_own_failures_c
     assert str(out / "row_b" / "failures.csv") in fail.loc[str(drive / "row_b"), "problem"]
     assert "no stereo pairs found" in fail.loc[str(drive / "row_c"), "problem"]
     assert str(drive / "row_a") not in fail.index
+
+
+def test_a_dry_run_exits_as_the_run_would_where_it_can_tell(tmp_path):
+    drive, out = tmp_path / "drive", tmp_path / "out"
+    (drive / "row_c" / "right").mkdir(parents=True)              # the left camera died
+    write_input_folder(tmp_path / "src")
+    shutil.copy(tmp_path / "src" / "right" / "f0.png", drive / "row_c" / "right" / "f0.png")
+    dry = invoke("width", drive, "-o", out, "-q", "--dry-run")
+    real = invoke("width", drive, "-o", out, "-q")
+    assert dry.exit_code == real.exit_code == 2, (dry.output, real.output)
+    coco = write_input_folder(drive / "row_a")
+    dry = invoke("width", drive, "-d", coco, "-o", tmp_path / "out2", "-q", "--dry-run")
+    real = invoke("width", drive, "-d", coco, "-o", tmp_path / "out2", "-q")
+    assert dry.exit_code == real.exit_code == 1, (dry.output, real.output)
+    shutil.rmtree(drive / "row_c")
+    assert invoke("width", drive, "-d", coco, "-o", tmp_path / "out2", "-q", "--dry-run").exit_code == 0
 
 
 def test_a_drive_batch_refuses_an_out_that_is_the_drive_or_a_row(tmp_path):
@@ -1069,7 +1088,7 @@ def test_a_drive_shares_its_calibration_and_passes_over_its_own_folders(tmp_path
     r = invoke("width", drive, "-d", coco, "-o", out, "-q")
     assert r.exit_code == 0, r.output
     assert "2 of 2 folder(s) processed" in r.output
-    assert sorted(p.name for p in out.iterdir()) == [".phenocli", "row_a", "row_b"]
+    assert sorted(p.name for p in out.iterdir()) == [".phenocli", "batch.json", "row_a", "row_b", "traits.csv"]
     for row in ("row_a", "row_b"):
         stalks = pd.read_csv(out / row / "stalks.csv")
         assert stalks["width_mm"].to_numpy() == pytest.approx(20.0, abs=1.0)

@@ -11,14 +11,18 @@ from __future__ import annotations
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 
 from ..atomic import check_out_folder
 from ..batch import begin_batch, check_batch_out, refuse_batch_out
-from ..errors import PhenoError
+from ..errors import EXIT_BAD_INPUT, EXIT_FAILED_FRAMES, PhenoError
 from ..reports import check_out_is_a_runs
 from .extract import ExtractOptions, ExtractResult, extract
 from .reader import BAG_SUFFIXES, is_bag
+
+if TYPE_CHECKING:
+    from ..runner import DryRun
 
 
 def bag_inputs(path: Path) -> list[Path] | None:
@@ -123,11 +127,13 @@ def prepare_bags(bags: list[Path], out: Path, opts: ExtractOptions, single: bool
     return runs
 
 
-def dry_run_lines(bags: list[Path], out: Path, opts: ExtractOptions, single: bool) -> list[str]:
-    """What a run would extract from each bag, without extracting anything."""
+def dry_run_lines(bags: list[Path], out: Path, opts: ExtractOptions, single: bool) -> DryRun:
+    """What a run would extract from each bag, without extracting anything, and the exit code the
+    run would have for the bags it cannot open: 1 for some, 2 for all (the frames are not read)."""
+    from ..runner import DryRun
     from .reader import Bag
     from .topics import choose_stereo
-    lines = []
+    lines, skipped = [], 0
     for bag, name in zip(bags, run_names(bags)):
         target = (out if single else out / name) / "frames"
         try:
@@ -138,4 +144,5 @@ def dry_run_lines(bags: list[Path], out: Path, opts: ExtractOptions, single: boo
                              f"({'?' if n is None else n} left images) -> would extract into {target}")
         except PhenoError as exc:
             lines.append(f"bag {bag}: skipped: {exc}")
-    return lines
+            skipped += 1
+    return DryRun(lines, 0 if not skipped else EXIT_BAD_INPUT if skipped == len(bags) else EXIT_FAILED_FRAMES)
