@@ -67,10 +67,14 @@ def _header(path: Path) -> str:
 
 
 def begin_batch(out: Path, kind: str) -> None:
-    """Check ``out`` (:func:`check_batch_out`) and mark it as a batch of ``kind`` ("folders", "bags")."""
+    """Check ``out`` (:func:`check_batch_out`) and mark it as a batch of ``kind`` ("folders", "bags").
+    The last batch's traits.csv and batch.json go: its runs are about to be redone, and a batch
+    stopped half-way must not leave a table of the night before beside them."""
     check_batch_out(out)
     atomic_write_bytes(Path(out) / BATCH_MARKER,
                        json.dumps({"phenocli_version": __version__, "batch_of": kind}).encode())
+    for name in (BATCH_PROVENANCE, BATCH_TRAITS):
+        (Path(out) / name).unlink(missing_ok=True)
 
 
 def write_batch_failures(out: Path, rows: list[tuple[str, str, str]]) -> Path | None:
@@ -84,34 +88,40 @@ def write_batch_failures(out: Path, rows: list[tuple[str, str, str]]) -> Path | 
     return path
 
 
-def write_batch_traits(out: Path, ran: list[BatchItem], config: dict, err: Callable[[str], None]) -> Path | None:
+def write_batch_traits(out: Path, ran: list[BatchItem], config: dict, err: Callable[[str], None],
+                       counts: bool = False) -> Path | None:
     """OUT/traits.csv: the traits.csv of each run in ``ran`` (those this batch ran; in order), with
-    the run's folder name as ``run``; and OUT/batch.json, their provenance (``config``: what the
-    batch ran). None (and no stale
-    traits.csv) when no run wrote traits (a detect batch, or no positions). A run's traits.csv that
-    cannot be read is said on ``err`` and left out; its own folder still holds it."""
+    the run's folder name as ``run``; then OUT/batch.json, their provenance (``config``: what the
+    batch ran). Returns traits.csv's path, None (and no stale traits.csv) when no run wrote traits
+    (a detect batch, or no positions). With ``counts`` (the pipeline counts), a run without traits
+    (no positions, or no stalk with a depth) is said on ``err``, as is one whose traits.csv cannot
+    be read; either is left out of the table, and its own folder says why."""
     runs, prov = [], []
     for it in ran:
         path = Path(it.out) / "traits.csv"
-        prov.append({"source": str(it.source), "out": it.out.name, **run_provenance(it.out),
-                     "traits": path.is_file()})
+        prov.append({"source": str(Path(it.source).resolve()), "out": it.out.name,
+                     **run_provenance(Path(it.out).resolve()), "traits": path.is_file()})
         if not path.is_file():
+            if counts:
+                err(f"phenocli: note: {it.source}: no traits (no frame positions, or no stalk with a depth: see "
+                    f"{Path(it.out) / 'frames.csv'}), so it is not in {Path(out) / BATCH_TRAITS}")
             continue
         try:
             runs.append((it.out.name, read_traits(path)))
         except (OSError, ValueError) as exc:
             err(f"phenocli: {path}: cannot be read ({exc}): left out of {Path(out) / BATCH_TRAITS}")
             prov[-1]["traits"] = False
+    target = Path(out) / BATCH_TRAITS
+    if runs:
+        atomic_write_csv(combine_traits(runs), target)
+    else:
+        target.unlink(missing_ok=True)
     record = provenance(config=config, calibration=None, inputs={"runs": prov})
     for key in ("calibration", "weights"):     # each run's own are in its entry: the batch used none
         record.pop(key)
+    # written last: a batch.json names a finished batch, and its traits.csv is that batch's
     atomic_write_json(record, Path(out) / BATCH_PROVENANCE)
-    target = Path(out) / BATCH_TRAITS
-    if not runs:
-        target.unlink(missing_ok=True)
-        return None
-    atomic_write_csv(combine_traits(runs), target)
-    return target
+    return target if runs else None
 
 
 def lost_frames(run_out: Path) -> str | None:
@@ -140,11 +150,11 @@ class BatchItem:
 
 
 def run_batch(items: list[BatchItem], out: Path, stage: str, noun: str,
-              echo: Callable[[str], None], err: Callable[[str], None]) -> int:
+              echo: Callable[[str], None], err: Callable[[str], None], counts: bool = False) -> int:
     """Run every item, recording in OUT/failures.csv each that could not be run (its problem) or
     lost frames; return the batch's exit code: 0, 1 when something was recorded and an item ran,
     2 when none ran (bad input, as for one). ``stage`` names the pipeline in the records, ``noun``
-    the items in the summary line."""
+    the items in the summary line; ``counts``: the pipeline counts, so each run should give traits."""
     failed: list[tuple[str, str, str]] = []
     ran: list[BatchItem] = []
     worst = 0
@@ -166,7 +176,7 @@ def run_batch(items: list[BatchItem], out: Path, stage: str, noun: str,
         if code and (lost := lost_frames(it.out)):
             failed.append((str(it.source), stage, lost))
     path = write_batch_failures(out, failed)
-    traits = write_batch_traits(out, ran, {"batch_of": f"{noun}s", "pipeline": stage}, err)
+    traits = write_batch_traits(out, ran, {"batch_of": f"{noun}s", "pipeline": stage}, err, counts)
     echo(f"{len(ran)} of {len(items)} {noun}(s) processed → {out}")
     if traits is not None:
         echo(f"  wrote {traits}")

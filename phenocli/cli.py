@@ -48,7 +48,7 @@ Rotate90Opt = typer.Option(False, "--rotate90", help="Detect on images turned 90
 ConfigOpt = typer.Option(None, "--config", "-c", help="Pipeline file to use instead of the shipped one.")
 SetOpt = typer.Option(None, "--set", help="Override a parameter: STAGE.PARAM=VALUE (repeatable).")
 ForceOpt = typer.Option(False, "--force", help="Redo frames whose outputs already exist.")
-DryOpt = typer.Option(False, "--dry-run", help="List what would be processed and what is skipped, then stop (exit 1 where frames would fail).")
+DryOpt = typer.Option(False, "--dry-run", help="List what would be processed and what is skipped, then stop (exit 1 where frames would fail or inputs be skipped, 2 where none could run).")
 OverlayOpt = typer.Option(False, "--overlays", help="Write OUT/overlays/NAME.png showing boxes, masks and widths.")
 QuietOpt = typer.Option(False, "--quiet", "-q", help="No progress bar.")
 LeftOpt = typer.Option(None, "--left", help="Bags: left image topic (default: found from the topic names).")
@@ -111,7 +111,7 @@ def _run(pipeline_ref: str, input: Path, out: Path, calib, detections, sets, for
                         f"(e.g. {beside[0].name}): give each as INPUT")
             if dry_run:
                 check_out(out, single, probe=False)
-                plan = dry_run_lines(bags, out, bag_opts, single)
+                plan = dry_run_lines(bags, out, bag_opts, single, needs_calibration=pipeline.reads_depth)
                 typer.echo("\n".join(plan.lines))
                 if plan.exit_code:
                     raise typer.Exit(plan.exit_code)
@@ -132,7 +132,7 @@ def _run(pipeline_ref: str, input: Path, out: Path, calib, detections, sets, for
             noun = "bag"
     except PhenoError as exc:
         _fatal(exc)
-    worst = run_batch(items, out, pipeline.name, noun, typer.echo, err)
+    worst = run_batch(items, out, pipeline.name, noun, typer.echo, err, counts=pipeline.params("count") is not None)
     if worst:
         raise typer.Exit(worst)
 

@@ -33,12 +33,17 @@ PLOT_TRAITS = {
 
 def plot_traits(plots: pd.DataFrame) -> pd.DataFrame:
     """The plots table (count stage's PLOT_COLUMNS) in long form: one row per plot and trait, in
-    plot order then PLOT_TRAITS order, value as float (NaN where the plot has none, e.g. no width
-    measured) and the trait's unit. Plot ids are text."""
+    plot order then PLOT_TRAITS order, value as float and the trait's unit. Plot ids are text.
+
+    A value is NaN where the plot has none: no width measured (and no spread from one width), and
+    no count on a plot the frames never covered (length_m 0): plots.csv shows that by an empty
+    covered_from_m, which the long form leaves out, and a database would read a 0 as none grew."""
     rows = []
     for pl in plots.to_dict("records"):
+        length = pl.get("length_m", math.nan)
+        covered = length is not None and not pd.isna(length) and length > 0
         for trait, unit in PLOT_TRAITS.items():
-            v = pl.get(trait, math.nan)
+            v = pl.get(trait, math.nan) if covered or trait == "length_m" else math.nan
             rows.append({"plot_id": str(pl["plot_id"]), "trait": trait,
                          "value": float(v) if v is not None and not pd.isna(v) else math.nan, "unit": unit})
     return pd.DataFrame(rows, columns=TRAIT_COLUMNS).astype({"value": float})

@@ -1085,3 +1085,38 @@ def test_a_hand_edited_extract_json_is_not_trusted_rather_than_a_crash(tmp_path)
     (out / "extract.json").write_text(json.dumps(prov))
     res = extract(bag, out, ExtractOptions())
     assert res.frames == 2 and not any("not read again" in n for n in res.notes)
+
+
+def test_a_dry_run_on_bags_exits_as_the_run_would_for_what_opening_them_tells(tmp_path):
+    drives = tmp_path / "drives"
+    drives.mkdir()
+    write_stereo_bag(drives / "good.bag", frames(2), storage="ros1", cameras=cameras())
+    full = write_stereo_bag(tmp_path / "full.bag", frames(6, seed=1), storage="ros1", cameras=cameras())
+    (drives / "cut.bag").write_bytes(full.read_bytes()[: int(full.stat().st_size * 0.6)])
+    bare = write_stereo_bag(tmp_path / "bare.bag", frames(2), storage="ros1")       # no CameraInfo
+
+    def both(*args):
+        dry = CliRunner().invoke(app, [*map(str, args), "-q", "--dry-run"])
+        real = CliRunner().invoke(app, [*map(str, args), "-q"])
+        return dry, real
+
+    # a damaged bag runs up to the damage, and the run says so with exit 1
+    dry, real = both("disparity", drives / "cut.bag", "--out", tmp_path / "o1")
+    assert dry.exit_code == real.exit_code == 1, (dry.output, real.output)
+    assert "up to the damage: damaged or cut short" in dry.output
+    # no CameraInfo and no --calib: a pipeline that reads depth cannot run it; detect can
+    dry, real = both("disparity", bare, "--out", tmp_path / "o2")
+    assert dry.exit_code == real.exit_code == 2, (dry.output, real.output)
+    assert "no CameraInfo topic for both cameras: pass --calib" in dry.output
+    assert CliRunner().invoke(app, ["detect", str(bare), "--out", str(tmp_path / "o3"), "--dry-run"]).exit_code == 0
+    # options that no bag can satisfy
+    dry, real = both("disparity", drives / "good.bag", "--out", tmp_path / "o4", "--start", "10", "--end", "5")
+    assert dry.exit_code == real.exit_code == 2 and "--end must be after --start" in dry.output
+    dry, real = both("disparity", drives / "good.bag", "--out", tmp_path / "o5", "--start", "100")
+    assert dry.exit_code == real.exit_code == 2 and "at or after the end of the bag" in dry.output
+    # a folder of bags, one of whose OUT folders holds someone else's report
+    (tmp_path / "o6" / "good").mkdir(parents=True)
+    (tmp_path / "o6" / "good" / "stalks.csv").write_text("a,b\n")
+    dry, real = both("disparity", drives, "--out", tmp_path / "o6")
+    assert dry.exit_code == real.exit_code == 1, (dry.output, real.output)
+    assert f"bag {drives / 'good.bag'}: skipped" in dry.output

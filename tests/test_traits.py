@@ -3,6 +3,7 @@
 import json
 import math
 import shutil
+from pathlib import Path
 
 import pandas as pd
 import pytest
@@ -28,17 +29,24 @@ def test_plot_traits_is_the_plots_table_in_long_form_with_units():
         {"plot_id": "008", "start_m": 2.0, "end_m": 4.0, "covered_from_m": 2.0, "covered_to_m": 2.5, "length_m": 0.5,
          "stalks": 0, "stalks_per_m": 0.0, "n_measured": 0, "width_mm_mean": math.nan, "width_mm_median": math.nan,
          "width_mm_std": math.nan},
+        # never reached by the robot: plots.csv says 0 stalks over 0 m, the long form no count at all
+        {"plot_id": "009", "start_m": 4.0, "end_m": 6.0, "covered_from_m": math.nan, "covered_to_m": math.nan,
+         "length_m": 0.0, "stalks": 0, "stalks_per_m": math.nan, "n_measured": 0, "width_mm_mean": math.nan,
+         "width_mm_median": math.nan, "width_mm_std": math.nan},
     ])
     t = plot_traits(plots)
     assert list(t.columns) == ["plot_id", "trait", "value", "unit"]
-    assert len(t) == 2 * len(PLOT_TRAITS)
+    assert len(t) == 3 * len(PLOT_TRAITS)
     v = t.set_index(["plot_id", "trait"])
     assert v.loc[("007", "stalks_per_m"), "value"] == 9.0 and v.loc[("007", "stalks_per_m"), "unit"] == "stalks/m"
     assert v.loc[("007", "width_mm_median"), "value"] == 21.0 and v.loc[("007", "width_mm_median"), "unit"] == "mm"
     assert v.loc[("008", "length_m"), "value"] == 0.5 and v.loc[("008", "length_m"), "unit"] == "m"
     assert v.loc[("008", "stalks"), "value"] == 0 and math.isnan(v.loc[("008", "width_mm_mean"), "value"])
+    assert v.loc[("009", "length_m"), "value"] == 0
+    assert all(math.isnan(v.loc[("009", k), "value"]) for k in PLOT_TRAITS if k != "length_m")
     # geometry stays in plots.csv
     assert "start_m" not in set(t["trait"]) and "covered_from_m" not in set(t["trait"])
+    t = t[t["plot_id"] != "009"]
     both = combine_traits([("row_2", t), ("empty", t.iloc[:0]), ("row_1", t)])
     assert list(both.columns) == ["run", "plot_id", "trait", "value", "unit"]
     assert list(both["run"].unique()) == ["row_2", "row_1"] and len(both) == 2 * len(t)
@@ -70,8 +78,9 @@ def test_a_run_writes_traits_from_its_plots_and_a_plot_id_stays_text(tmp_path):
     assert not (out / "traits.csv").exists() and not (out / "plots.csv").exists()
 
 
-def test_a_batch_gathers_its_rows_traits_in_one_table_with_their_provenance(tmp_path):
-    drive, out = tmp_path / "drive", tmp_path / "out"
+def test_a_batch_gathers_its_rows_traits_in_one_table_with_their_provenance(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)          # a cron job's relative paths: batch.json records absolute ones
+    drive, out = Path("drive"), Path("out")
     coco = write_input_folder(drive / "row_a")
     write_input_folder(drive / "row_b")
     # frames a metre apart: three stalks, none seen twice (one boxes file fits both rows' images)
@@ -95,8 +104,9 @@ def test_a_batch_gathers_its_rows_traits_in_one_table_with_their_provenance(tmp_
     runs = {e["out"]: e for e in prov["inputs"]["runs"]}
     assert set(runs) == {"row_a", "row_b"} and prov["config"] == {"batch_of": "folders", "pipeline": "width"}
     assert runs["row_b"]["run_json_sha256"] == sha256_file(out / "row_b" / "run.json")
+    assert runs["row_b"]["run_json"] == str(tmp_path / "out" / "row_b" / "run.json")
     assert runs["row_b"]["calibration_sha256"] == sha256_file(drive / "row_b" / "calibration" / "calib.yaml")
-    assert runs["row_a"]["source"] == str(drive / "row_a") and prov["phenocli_version"]
+    assert runs["row_a"]["source"] == str(tmp_path / "drive" / "row_a") and prov["phenocli_version"]
     # the row arrives: it joins the table; the others are not redone
     shutil.rmtree(drive / "row_c")
     write_input_folder(drive / "row_c")
@@ -104,6 +114,11 @@ def test_a_batch_gathers_its_rows_traits_in_one_table_with_their_provenance(tmp_
     assert r.exit_code == 0 and r.output.count("0 frame(s) processed, 3 already done") == 2, r.output
     t = pd.read_csv(out / "traits.csv", dtype={"run": str})
     assert list(t["run"].unique()) == ["row_a", "row_b", "row_c"]
+    # a row that runs but has no positions gives no traits: a note says so, and it is left out
+    (drive / "row_c" / "frames.csv").unlink()
+    r = invoke("width", drive, "-d", coco, "-o", out, "-q")
+    assert r.exit_code == 0 and f"{drive / 'row_c'}: no traits (no frame positions" in r.output, r.output
+    assert list(pd.read_csv(out / "traits.csv", dtype={"run": str})["run"].unique()) == ["row_a", "row_b"]
     # a batch that measures no traits leaves no table from before
     r = invoke("run", "detect", drive, "-d", coco, "-o", out, "-q")
     assert r.exit_code == 0, r.output
@@ -123,3 +138,13 @@ def test_a_batch_refuses_an_out_whose_traits_or_batch_json_it_did_not_write(tmp_
     r = invoke("width", drive, "-d", coco, "-o", other, "-q")
     assert r.exit_code == 2 and "batch.json: was not written by a phenocli batch" in r.output, r.output
     assert (other / "batch.json").read_text() == "{}" and not (other / "row_a").exists()
+
+
+def test_a_batch_that_starts_removes_the_last_ones_table_so_a_stopped_one_leaves_none(tmp_path):
+    from phenocli.batch import begin_batch, is_batch_out
+    drive, out = tmp_path / "drive", tmp_path / "out"
+    coco = write_input_folder(drive / "row_a")
+    assert invoke("width", drive, "-d", coco, "-o", out, "-q").exit_code == 0
+    assert (out / "traits.csv").is_file() and (out / "batch.json").is_file()
+    begin_batch(out, "folders")          # what a batch does before its first run
+    assert is_batch_out(out) and not (out / "traits.csv").exists() and not (out / "batch.json").exists()

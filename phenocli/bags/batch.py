@@ -127,22 +127,41 @@ def prepare_bags(bags: list[Path], out: Path, opts: ExtractOptions, single: bool
     return runs
 
 
-def dry_run_lines(bags: list[Path], out: Path, opts: ExtractOptions, single: bool) -> DryRun:
+def dry_run_lines(bags: list[Path], out: Path, opts: ExtractOptions, single: bool,
+                  needs_calibration: bool = True) -> DryRun:
     """What a run would extract from each bag, without extracting anything, and the exit code the
-    run would have for the bags it cannot open: 1 for some, 2 for all (the frames are not read)."""
+    run would have as far as opening the bags tells: 2 when no bag could be run, 1 when some could
+    not or one is damaged (its frames up to the damage would be run), else 0. The checks are those
+    the run makes before it decodes an image: the options, an OUT a bag's run may not write into,
+    the topics, ``--start`` against the bag's span, and (for a pipeline that reads depth and no
+    ``--calib``) a CameraInfo topic for each camera. PhenoError for bad options."""
     from ..runner import DryRun
+    from .extract import check_start
     from .reader import Bag
-    from .topics import choose_stereo
-    lines, skipped = [], 0
+    from .topics import camera_info_for, choose_stereo
+    if errs := opts.check():
+        raise PhenoError(None, "; ".join(errs))
+    lines, skipped, damaged = [], 0, 0
     for bag, name in zip(bags, run_names(bags)):
-        target = (out if single else out / name) / "frames"
+        run_out = out if single else out / name
         try:
+            check_out_is_a_runs(run_out)
             with Bag(bag) as b:
                 left, right = choose_stereo(b.info, opts.left, opts.right)
+                check_start(b, opts)
+                if needs_calibration and opts.calib is None and not (
+                        camera_info_for(b.info, left) and camera_info_for(b.info, right)):
+                    raise PhenoError(bag, "the bag has no CameraInfo topic for both cameras: pass --calib")
                 n = b.info.topics[left].count
-                lines.append(f"bag {bag}: {b.info.kind} {b.info.storage}; stereo {left} + {right} "
-                             f"({'?' if n is None else n} left images) -> would extract into {target}")
+                line = (f"bag {bag}: {b.info.kind} {b.info.storage}; stereo {left} + {right} "
+                        f"({'?' if n is None else n} left images) -> would extract into {run_out / 'frames'}")
+                damage = b.damage or next((x for x in b.info.notes if x.startswith("damaged")), None)
+                if damage:
+                    damaged += 1
+                    line += f" (up to the damage: {damage})"
+                lines.append(line)
         except PhenoError as exc:
             lines.append(f"bag {bag}: skipped: {exc}")
             skipped += 1
-    return DryRun(lines, 0 if not skipped else EXIT_BAD_INPUT if skipped == len(bags) else EXIT_FAILED_FRAMES)
+    code = EXIT_BAD_INPUT if skipped == len(bags) else EXIT_FAILED_FRAMES if skipped or damaged else 0
+    return DryRun(lines, code)
