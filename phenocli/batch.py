@@ -58,6 +58,12 @@ def check_batch_out(out: Path, probe: bool = True) -> None:
                             "run would replace it: give another --out")
 
 
+def _abs(path: Path) -> str:
+    """A path as the batch's records give it: absolute (a cron job's working folder is not recorded),
+    with the links as given."""
+    return str(Path(path).absolute())
+
+
 def _header(path: Path) -> str:
     try:
         with open(path, errors="replace") as fh:
@@ -68,12 +74,12 @@ def _header(path: Path) -> str:
 
 def begin_batch(out: Path, kind: str) -> None:
     """Check ``out`` (:func:`check_batch_out`) and mark it as a batch of ``kind`` ("folders", "bags").
-    The last batch's traits.csv and batch.json go: its runs are about to be redone, and a batch
-    stopped half-way must not leave a table of the night before beside them."""
+    The last batch's traits.csv, batch.json and failures.csv go: its runs are about to be redone,
+    and a batch stopped half-way must not leave the night before's beside them."""
     check_batch_out(out)
     atomic_write_bytes(Path(out) / BATCH_MARKER,
                        json.dumps({"phenocli_version": __version__, "batch_of": kind}).encode())
-    for name in (BATCH_PROVENANCE, BATCH_TRAITS):
+    for name in (BATCH_PROVENANCE, BATCH_TRAITS, "failures.csv"):
         (Path(out) / name).unlink(missing_ok=True)
 
 
@@ -88,29 +94,31 @@ def write_batch_failures(out: Path, rows: list[tuple[str, str, str]]) -> Path | 
     return path
 
 
-def write_batch_traits(out: Path, ran: list[BatchItem], config: dict, err: Callable[[str], None],
-                       counts: bool = False) -> Path | None:
-    """OUT/traits.csv: the traits.csv of each run in ``ran`` (those this batch ran; in order), with
-    the run's folder name as ``run``; then OUT/batch.json, their provenance (``config``: what the
-    batch ran). Returns traits.csv's path, None (and no stale traits.csv) when no run wrote traits
-    (a detect batch, or no positions). With ``counts`` (the pipeline counts), a run without traits
-    (no positions, or no stalk with a depth) is said on ``err``, as is one whose traits.csv cannot
-    be read; either is left out of the table, and its own folder says why."""
-    runs, prov = [], []
-    for it in ran:
-        path = Path(it.out) / "traits.csv"
-        prov.append({"source": str(Path(it.source).resolve()), "out": it.out.name,
-                     **run_provenance(Path(it.out).resolve()), "traits": path.is_file()})
-        if not path.is_file():
-            if counts:
-                err(f"phenocli: note: {it.source}: no traits (no frame positions, or no stalk with a depth: see "
-                    f"{Path(it.out) / 'frames.csv'}), so it is not in {Path(out) / BATCH_TRAITS}")
+def write_batch_traits(out: Path, items: list[BatchItem], ran: list[BatchItem], config: dict,
+                       err: Callable[[str], None]) -> tuple[Path | None, list[BatchItem]]:
+    """OUT/traits.csv: the traits.csv of each run in ``ran`` (those of ``items`` this batch ran; in
+    order), with the run's folder name as ``run``; then OUT/batch.json, the provenance of every
+    item (``config``: what the batch ran): for one that ran, its run.json's sha256, settings,
+    weights and calibration; for one that did not, why. Returns (traits.csv's path, or None and no
+    stale file when no run wrote traits; the runs in ``ran`` without traits). A run's traits.csv
+    that cannot be read is said on ``err`` and counts as none."""
+    runs, prov, without = [], [], []
+    ran_ids = {id(it) for it in ran}
+    for it in items:
+        entry = {"source": _abs(it.source), "out": it.out.name}
+        if id(it) not in ran_ids:
+            prov.append({**entry, "ran": False, "problem": it.problem})
             continue
-        try:
-            runs.append((it.out.name, read_traits(path)))
-        except (OSError, ValueError) as exc:
-            err(f"phenocli: {path}: cannot be read ({exc}): left out of {Path(out) / BATCH_TRAITS}")
-            prov[-1]["traits"] = False
+        path = Path(it.out) / "traits.csv"
+        prov.append({**entry, "ran": True, **run_provenance(Path(it.out).absolute()), "traits": path.is_file()})
+        if path.is_file():
+            try:
+                runs.append((it.out.name, read_traits(path)))
+                continue
+            except (OSError, ValueError) as exc:
+                err(f"phenocli: {path}: cannot be read ({exc}): left out of {Path(out) / BATCH_TRAITS}")
+                prov[-1]["traits"] = False
+        without.append(it)
     target = Path(out) / BATCH_TRAITS
     if runs:
         atomic_write_csv(combine_traits(runs), target)
@@ -121,7 +129,7 @@ def write_batch_traits(out: Path, ran: list[BatchItem], config: dict, err: Calla
         record.pop(key)
     # written last: a batch.json names a finished batch, and its traits.csv is that batch's
     atomic_write_json(record, Path(out) / BATCH_PROVENANCE)
-    return target if runs else None
+    return (target if runs else None), without
 
 
 def lost_frames(run_out: Path) -> str | None:
@@ -150,36 +158,51 @@ class BatchItem:
 
 
 def run_batch(items: list[BatchItem], out: Path, stage: str, noun: str,
-              echo: Callable[[str], None], err: Callable[[str], None], counts: bool = False) -> int:
+              echo: Callable[[str], None], err: Callable[[str], None], counts: bool = False,
+              source: Path | None = None) -> int:
     """Run every item, recording in OUT/failures.csv each that could not be run (its problem) or
     lost frames; return the batch's exit code: 0, 1 when something was recorded and an item ran,
     2 when none ran (bad input, as for one). ``stage`` names the pipeline in the records, ``noun``
-    the items in the summary line; ``counts``: the pipeline counts, so each run should give traits."""
+    the items in the summary line, ``source`` the batch's input in batch.json. With ``counts`` (the
+    pipeline counts) a run that gives no traits while others do (a row whose frames.csv was
+    forgotten) is recorded too: its row would be missing from OUT/traits.csv. When no run gives
+    traits (rows without positions, measured for widths alone) that is said, not recorded."""
     failed: list[tuple[str, str, str]] = []
     ran: list[BatchItem] = []
     worst = 0
     for it in items:
         if it.run is None:
-            failed.append((str(it.source), it.stage, it.problem or "not run"))
+            failed.append((_abs(it.source), it.stage, it.problem or "not run"))
             continue
         if it.warning:
-            failed.append((str(it.source), it.stage, it.warning))
+            failed.append((_abs(it.source), it.stage, it.warning))
             worst = max(worst, EXIT_FAILED_FRAMES)
         try:
             code = it.run()
         except PhenoError as exc:
-            failed.append((str(it.source), stage, str(exc)))
+            failed.append((_abs(it.source), stage, str(exc)))
+            it.problem = str(exc)
             err(f"phenocli: {exc} (skipped)")
             continue
         worst = max(worst, code)
         ran.append(it)
         if code and (lost := lost_frames(it.out)):
-            failed.append((str(it.source), stage, lost))
+            failed.append((_abs(it.source), stage, lost))
+    config = {"batch_of": f"{noun}s", "pipeline": stage,
+              "input": str(Path(source).absolute()) if source is not None else None}
+    traits, without = write_batch_traits(out, items, ran, config, err)
+    if counts and without:
+        why = "no traits (no frame positions in its frames.csv, or no stalk with a depth: see {})"
+        if traits is not None:
+            failed += [(_abs(it.source), stage, why.format(Path(it.out) / "frames.csv")) for it in without]
+        else:
+            err(f"phenocli: note: no run gave traits, so there is no {Path(out) / BATCH_TRAITS}: "
+                + why.format(Path(without[0].out) / "frames.csv"))
     path = write_batch_failures(out, failed)
-    traits = write_batch_traits(out, ran, {"batch_of": f"{noun}s", "pipeline": stage}, err, counts)
     echo(f"{len(ran)} of {len(items)} {noun}(s) processed → {out}")
-    if traits is not None:
-        echo(f"  wrote {traits}")
+    for p in (traits, path, Path(out) / BATCH_PROVENANCE):
+        if p is not None:
+            echo(f"  wrote {p}")
     if path is not None:
         err(f"  {len(failed)} problem(s) recorded in {path}")
         worst = max(worst, EXIT_FAILED_FRAMES if ran else EXIT_BAD_INPUT)

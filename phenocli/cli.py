@@ -132,7 +132,8 @@ def _run(pipeline_ref: str, input: Path, out: Path, calib, detections, sets, for
             noun = "bag"
     except PhenoError as exc:
         _fatal(exc)
-    worst = run_batch(items, out, pipeline.name, noun, typer.echo, err, counts=pipeline.params("count") is not None)
+    worst = run_batch(items, out, pipeline.name, noun, typer.echo, err, counts=pipeline.params("count") is not None,
+                      source=input)
     if worst:
         raise typer.Exit(worst)
 

@@ -137,6 +137,10 @@ class Run:
             self.calib = no_calibration()
             self._warn(f"{Path(opts.input)}: no calibration/: boxes are in the images' own pixels, unrectified (a "
                        "width or count run rectifies the frames first: detect those with their calibration)")
+        elif not opts.calib and not calib_path.exists():
+            raise PhenoError(calib_path, "no such folder: give the calibration with --calib, or put it in "
+                                         f"{calib_path} (for a drive of row folders, a calibration/ beside the rows "
+                                         "serves every row without one)")
         else:
             self.calib = load_calibration(calib_path)
         self._check_image_size()

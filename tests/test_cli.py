@@ -1120,3 +1120,17 @@ def test_frame_folders_beside_bags_with_loose_images_do_not_stop_the_bags(tmp_pa
     shutil.copy(drive / "row_7" / "left" / "f0.png", drive / "cover.png")
     r = invoke("detect", drive, "-o", tmp_path / "out", "-q", "--dry-run")
     assert r.exit_code == 0 and f"bag {drive / 'a.bag'}" in r.output, r.output
+
+
+def test_a_row_without_its_calibration_is_told_where_one_would_serve(tmp_path):
+    drive, out = tmp_path / "drive", tmp_path / "out"
+    coco = write_input_folder(drive / "row_a")
+    write_input_folder(drive / "row_b")
+    shutil.rmtree(drive / "row_b" / "calibration")
+    r = invoke("width", drive, "-d", coco, "-o", out, "-q")
+    assert r.exit_code == 1, r.output
+    problem = pd.read_csv(out / "failures.csv").set_index("source").loc[str(drive / "row_b"), "problem"]
+    assert "no such folder: give the calibration with --calib" in problem
+    assert "a calibration/ beside the rows serves every row without one" in problem
+    shutil.move(drive / "row_a" / "calibration", drive / "calibration")     # the drive's, for both
+    assert invoke("width", drive, "-d", coco, "-o", out, "-q").exit_code == 0

@@ -102,7 +102,11 @@ def test_a_batch_gathers_its_rows_traits_in_one_table_with_their_provenance(tmp_
         assert own["value"].tolist() == pytest.approx(t.loc[t["run"] == run, "value"].tolist())
     prov = json.loads((out / "batch.json").read_text())
     runs = {e["out"]: e for e in prov["inputs"]["runs"]}
-    assert set(runs) == {"row_a", "row_b"} and prov["config"] == {"batch_of": "folders", "pipeline": "width"}
+    assert set(runs) == {"row_a", "row_b", "row_c"}
+    assert prov["config"] == {"batch_of": "folders", "pipeline": "width", "input": str(tmp_path / "drive")}
+    assert not runs["row_c"]["ran"] and "no stereo pairs found" in runs["row_c"]["problem"]
+    stages = {k: v for st in runs["row_a"]["stages"] for k, v in st.items()}
+    assert stages["width"]["height_cm"] == 30.48 and runs["row_a"]["created_utc"]
     assert runs["row_b"]["run_json_sha256"] == sha256_file(out / "row_b" / "run.json")
     assert runs["row_b"]["run_json"] == str(tmp_path / "out" / "row_b" / "run.json")
     assert runs["row_b"]["calibration_sha256"] == sha256_file(drive / "row_b" / "calibration" / "calib.yaml")
@@ -114,11 +118,23 @@ def test_a_batch_gathers_its_rows_traits_in_one_table_with_their_provenance(tmp_
     assert r.exit_code == 0 and r.output.count("0 frame(s) processed, 3 already done") == 2, r.output
     t = pd.read_csv(out / "traits.csv", dtype={"run": str})
     assert list(t["run"].unique()) == ["row_a", "row_b", "row_c"]
-    # a row that runs but has no positions gives no traits: a note says so, and it is left out
+    for name in ("traits.csv", "batch.json"):
+        assert f"wrote {out / name}" in r.output
+    # a row that runs but has no positions, while the others have: its frames.csv was forgotten,
+    # and its row would be missing from the table unnoticed, so it is recorded
     (drive / "row_c" / "frames.csv").unlink()
     r = invoke("width", drive, "-d", coco, "-o", out, "-q")
-    assert r.exit_code == 0 and f"{drive / 'row_c'}: no traits (no frame positions" in r.output, r.output
+    assert r.exit_code == 1, r.output
+    fail = pd.read_csv(out / "failures.csv")
+    assert fail["source"].tolist() == [str(tmp_path / "drive" / "row_c")]
+    assert "no traits (no frame positions" in fail.loc[0, "problem"]
     assert list(pd.read_csv(out / "traits.csv", dtype={"run": str})["run"].unique()) == ["row_a", "row_b"]
+    # rows measured for widths alone, none with positions: said, not held against the night
+    for row in ("row_a", "row_b"):
+        (drive / row / "frames.csv").unlink()
+    r = invoke("width", drive, "-d", coco, "-o", out, "-q")
+    assert r.exit_code == 0 and "no run gave traits" in r.output, r.output
+    assert not (out / "traits.csv").exists() and not (out / "failures.csv").exists()
     # a batch that measures no traits leaves no table from before
     r = invoke("run", "detect", drive, "-d", coco, "-o", out, "-q")
     assert r.exit_code == 0, r.output
@@ -146,5 +162,9 @@ def test_a_batch_that_starts_removes_the_last_ones_table_so_a_stopped_one_leaves
     coco = write_input_folder(drive / "row_a")
     assert invoke("width", drive, "-d", coco, "-o", out, "-q").exit_code == 0
     assert (out / "traits.csv").is_file() and (out / "batch.json").is_file()
+    (drive / "row_b" / "left").mkdir(parents=True)
+    assert invoke("width", drive, "-d", coco, "-o", out, "-q").exit_code == 1
+    assert (out / "failures.csv").is_file()
     begin_batch(out, "folders")          # what a batch does before its first run
-    assert is_batch_out(out) and not (out / "traits.csv").exists() and not (out / "batch.json").exists()
+    assert is_batch_out(out)
+    assert not any((out / n).exists() for n in ("traits.csv", "batch.json", "failures.csv"))
