@@ -24,6 +24,8 @@ PLOT_TRAITS = {
     "stalks": "stalks",             # unique stalks on the covered stretch, views merged
     "stalks_per_m": "stalks/m",
     "length_m": "m",                # covered row length the two above are over
+    "plot_length_m": "m",           # the plot's own length (end_m - start_m): stalks is the whole
+                                    #   plot's count only where the two agree
     "n_measured": "stalks",         # stalks with a width
     "width_mm_mean": "mm",          # over stalks, one value each (the median of its measured views)
     "width_mm_median": "mm",
@@ -42,8 +44,9 @@ def plot_traits(plots: pd.DataFrame) -> pd.DataFrame:
     for pl in plots.to_dict("records"):
         length = pl.get("length_m", math.nan)
         covered = length is not None and not pd.isna(length) and length > 0
+        pl["plot_length_m"] = float(pl["end_m"]) - float(pl["start_m"])
         for trait, unit in PLOT_TRAITS.items():
-            v = pl.get(trait, math.nan) if covered or trait == "length_m" else math.nan
+            v = pl.get(trait, math.nan) if covered or trait in ("length_m", "plot_length_m") else math.nan
             rows.append({"plot_id": str(pl["plot_id"]), "trait": trait,
                          "value": float(v) if v is not None and not pd.isna(v) else math.nan, "unit": unit})
     return pd.DataFrame(rows, columns=TRAIT_COLUMNS).astype({"value": float})

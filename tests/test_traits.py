@@ -41,9 +41,11 @@ def test_plot_traits_is_the_plots_table_in_long_form_with_units():
     assert v.loc[("007", "stalks_per_m"), "value"] == 9.0 and v.loc[("007", "stalks_per_m"), "unit"] == "stalks/m"
     assert v.loc[("007", "width_mm_median"), "value"] == 21.0 and v.loc[("007", "width_mm_median"), "unit"] == "mm"
     assert v.loc[("008", "length_m"), "value"] == 0.5 and v.loc[("008", "length_m"), "unit"] == "m"
+    assert v.loc[("008", "plot_length_m"), "value"] == 2.0       # a quarter of the plot was covered
+    assert v.loc[("009", "plot_length_m"), "value"] == 2.0
     assert v.loc[("008", "stalks"), "value"] == 0 and math.isnan(v.loc[("008", "width_mm_mean"), "value"])
     assert v.loc[("009", "length_m"), "value"] == 0
-    assert all(math.isnan(v.loc[("009", k), "value"]) for k in PLOT_TRAITS if k != "length_m")
+    assert all(math.isnan(v.loc[("009", k), "value"]) for k in PLOT_TRAITS if not k.endswith("length_m"))
     # geometry stays in plots.csv
     assert "start_m" not in set(t["trait"]) and "covered_from_m" not in set(t["trait"])
     t = t[t["plot_id"] != "009"]
@@ -64,7 +66,7 @@ def test_a_run_writes_traits_from_its_plots_and_a_plot_id_stays_text(tmp_path):
     for pl in plots.itertuples(index=False):
         got = t[t["plot_id"] == pl.plot_id].set_index("trait")["value"]
         for trait in PLOT_TRAITS:
-            want = getattr(pl, trait)
+            want = pl.end_m - pl.start_m if trait == "plot_length_m" else getattr(pl, trait)
             assert (math.isnan(got[trait]) and math.isnan(want)) or got[trait] == pytest.approx(want, rel=1e-5)
     # by construction: two stalks, one at 0.0 m and one at 0.15 m along the row, both 20 mm thick
     w = t.set_index(["plot_id", "trait"])["value"]
