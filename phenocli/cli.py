@@ -116,7 +116,10 @@ def _run(pipeline_ref: str, input: Path, out: Path, calib, detections, sets, for
                 if plan.exit_code:
                     raise typer.Exit(plan.exit_code)
                 return
-            runs = prepare_bags(bags, out, bag_opts, single, err, needs_calibration=pipeline.reads_depth)
+            from .runner import bag_pair_check
+            disparity = pipeline.params("disparity")
+            runs = prepare_bags(bags, out, bag_opts, single, err, needs_calibration=pipeline.reads_depth,
+                                check_pair=bag_pair_check(disparity) if disparity is not None else None)
 
             def run_bag(r):
                 return lambda: _run_folder(pipeline, r.frames, r.out, None, detections, force, False, overlays, quiet,

@@ -107,6 +107,32 @@ def load_pair(frame: Frame, calib: StereoCalibration, left_only: bool = False) -
     return calib.rectify(left, right)
 
 
+def swap_problem(left: np.ndarray, right: np.ndarray, params: dict) -> str | None:
+    """Why a rectified pair looks swapped (left image given as the right), or None: it matches far
+    better with both images mirrored (:func:`phenocli.stages.disparity.matched_fractions`)."""
+    given, mirrored = disparity_stage.matched_fractions(left, right, params)
+    if mirrored >= 0.3 and mirrored > 2 * given:
+        return f"the stereo pair matches far better with left and right swapped ({mirrored:.0%} of pixels against {given:.0%})"
+    return None
+
+
+def bag_pair_check(params: dict):
+    """For a bag's extraction (``extract(check_pair=...)``): a function of the first extracted pair's
+    left and right image files and its calibration folder that raises PhenoError when the pair is
+    swapped, so a bag with its topics the wrong way round fails before the rest of it is extracted,
+    rather than after. A pair it cannot read or rectify is left to the run's own checks."""
+    def check(left: Path, right: Path, calibration: Path) -> None:
+        try:
+            calib = load_calibration(calibration)
+            pair = load_pair(Frame(left.stem, left, right), calib)
+        except (PhenoError, FrameError):
+            return
+        if pair[0].shape == pair[1].shape and (problem := swap_problem(pair[0], pair[1], params)):
+            raise PhenoError(None, f"{problem} in its first frame: are the --left and --right topics swapped? (its "
+                                   "extraction was stopped there)")
+    return check
+
+
 def _check_calibrated_size(frame: Frame, left: np.ndarray, calib: StereoCalibration) -> None:
     """FrameError when the frame's left image is not the size its calibration is for."""
     if calib.image_size is not None and tuple(calib.image_size) != (left.shape[1], left.shape[0]):
@@ -311,11 +337,10 @@ class Run:
                 continue
             if left.shape != right.shape:
                 continue
-            given, mirrored = disparity_stage.matched_fractions(left, right, params)
-            if mirrored >= 0.3 and mirrored > 2 * given:
-                raise PhenoError(frame.left, f"the stereo pair matches far better with left and right swapped "
-                                             f"({mirrored:.0%} of pixels against {given:.0%}): are the left/ and "
-                                             "right/ images (or the bag's --left/--right topics) swapped?")
+            problem = swap_problem(left, right, params)
+            if problem:
+                raise PhenoError(frame.left, f"{problem}: are the left/ and right/ images (or the bag's --left/--right "
+                                             "topics) swapped?")
             return
 
     def _check_image_size(self, tries: int = 5) -> None:

@@ -1120,3 +1120,34 @@ def test_a_dry_run_on_bags_exits_as_the_run_would_for_what_opening_them_tells(tm
     dry, real = both("disparity", drives, "--out", tmp_path / "o6")
     assert dry.exit_code == real.exit_code == 1, (dry.output, real.output)
     assert f"bag {drives / 'good.bag'}: skipped" in dry.output
+
+
+def test_a_bag_with_its_stereo_topics_swapped_stops_at_its_first_frame(tmp_path):
+    import yaml
+    from phenocli.synth import write_scene
+    scene = tmp_path / "scene"
+    write_scene(scene, frames=4, seed=3, width=320, height=240)
+    cams = []
+    for side in ("left", "right"):
+        c = yaml.safe_load((scene / "calibration" / f"{side}.yaml").read_text())
+        cams.append({"width": c["image_width"], "height": c["image_height"], "K": c["camera_matrix"]["data"],
+                     "D": c["distortion_coefficients"]["data"], "R": c["rectification_matrix"]["data"],
+                     "P": c["projection_matrix"]["data"]})
+    names = sorted(p.name for p in (scene / "left").iterdir())
+    # the driver's topics the wrong way round: the right camera's images published as the left's
+    pairs = [StereoFrame(T0 + i * 500_000_000, cv2.imread(str(scene / "right" / n)), cv2.imread(str(scene / "left" / n)))
+             for i, n in enumerate(names)]
+    bag = write_stereo_bag(tmp_path / "row.bag", pairs, storage="ros1", cameras=tuple(cams))
+    r = CliRunner().invoke(app, ["disparity", str(bag), "--out", str(tmp_path / "out"), "-q"])
+    assert r.exit_code == 2, r.output
+    assert f"{bag}: the stereo pair matches far better with left and right swapped" in r.output
+    assert "in its first frame: are the --left and --right topics swapped? (its extraction was stopped there)" in r.output
+    assert len(list((tmp_path / "out" / "frames" / "left").iterdir())) == 1      # not the other three
+    # named the right way round, the same bag runs
+    r = CliRunner().invoke(app, ["disparity", str(bag), "--out", str(tmp_path / "out"), "-q",
+                                 "--left", "/stereo/right/image_rect_color", "--right", "/stereo/left/image_rect_color"])
+    assert r.exit_code == 0, r.output
+    assert len(list((tmp_path / "out" / "disparity").glob("*.npy"))) == 4
+    # detect matches no stereo: it does not check, and runs on the images as named
+    r = CliRunner().invoke(app, ["detect", str(bag), "--out", str(tmp_path / "det"), "-q"])
+    assert r.exit_code == 0, r.output

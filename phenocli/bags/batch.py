@@ -91,11 +91,13 @@ def claim_bags_out(out: Path, single: bool) -> None:
 
 
 def prepare_bags(bags: list[Path], out: Path, opts: ExtractOptions, single: bool,
-                 log: Callable[[str], None], needs_calibration: bool = True) -> list[BagRun]:
+                 log: Callable[[str], None], needs_calibration: bool = True,
+                 check_pair: Callable[[Path, Path, Path], None] | None = None) -> list[BagRun]:
     """Extract every bag; a bag that fails is kept with its problem (PhenoError when it is the only one).
 
     A bag without a usable calibration (no CameraInfo and no --calib) is a problem too for a
     pipeline that reads depth (``needs_calibration``); detect and segment take its frames as they are.
+    ``check_pair`` goes to :func:`extract` (a pipeline that matches stereo checks the first pair).
     """
     runs = []
     claim_bags_out(out, single)
@@ -103,7 +105,7 @@ def prepare_bags(bags: list[Path], out: Path, opts: ExtractOptions, single: bool
         run_out = out if single else out / name
         try:
             check_out_is_a_runs(run_out)       # before the bag is extracted into it
-            res = extract(bag, run_out / "frames", opts, log=log)
+            res = extract(bag, run_out / "frames", opts, log=log, check_pair=check_pair)
             if res.frames == 0:
                 raise PhenoError(bag, f"no stereo pairs extracted ({res.unmatched_left} left and "
                                       f"{res.unmatched_right} right images without a partner)")

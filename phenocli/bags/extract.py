@@ -536,8 +536,13 @@ def undecodable(log_ns: int, exc: Exception) -> tuple[str, str]:
 
 
 def extract(bag_path: Path | str, out: Path | str, opts: ExtractOptions | None = None,
-            log: Callable[[str], None] | None = None) -> ExtractResult:
+            log: Callable[[str], None] | None = None,
+            check_pair: Callable[[Path, Path, Path], None] | None = None) -> ExtractResult:
     """Extract one bag into ``out``; return what was written and what was not.
+
+    ``check_pair(left file, right file, OUT/calibration)`` is called on the first pair written,
+    when the bag brings no disparity of its own: a PhenoError it raises (a swapped pair) stops the
+    extraction there, named after the bag.
 
     PhenoError (one line, naming the bag) for a bag that cannot be opened, topics that are not
     there, an OUT holding another bag's frames, or bad options. A frame that cannot be decoded is
@@ -594,6 +599,7 @@ def extract(bag_path: Path | str, out: Path | str, opts: ExtractOptions | None =
                        dynamic_ncols=True)
 
         digests: dict[str, str] = {}                     # "left/NAME" -> payload digest of what is there now
+        to_check = check_pair if not disp_t and (out / "calibration").is_dir() else None
 
         def write_disparity(name: str, ditem) -> None:
             dmsg, dig = ditem
@@ -625,7 +631,7 @@ def extract(bag_path: Path | str, out: Path | str, opts: ExtractOptions | None =
                     del table[st]
 
         def handle_pair(stamp: int, lmsg, rmsg, log_ns: int, left_log_ns: int) -> None:
-            nonlocal pair_index, last_kept_pos
+            nonlocal pair_index, last_kept_pos, to_check
             pair_index += 1
             res.pairs += 1
             name = unique_name(stamp, left_log_ns, used_names, res.notes)
@@ -663,6 +669,16 @@ def extract(bag_path: Path | str, out: Path | str, opts: ExtractOptions | None =
                     res.existing += 1
             digests[f"left/{name}"], digests[f"right/{name}"] = lmsg[2], rmsg[2]
             kept.append((name, stamp, at))
+            if to_check is not None:
+                check, to_check = to_check, None
+                files = [next((out / side).glob(f"{name}.*"), None) for side in ("left", "right")]
+                if None not in files:
+                    try:
+                        check(files[0], files[1], out / "calibration")
+                    except PhenoError as exc:
+                        if bar is not None:
+                            bar.close()
+                        raise PhenoError(Path(bag_path), exc.problem) from None
             if disp_t:
                 d = nearest(pending_disp, stamp)
                 if d is not None:
