@@ -58,9 +58,9 @@ def check_batch_out(out: Path, probe: bool = True) -> None:
                             "run would replace it: give another --out")
 
 
-def _abs(path: Path) -> str:
-    """A path as the batch's records give it: absolute (a cron job's working folder is not recorded),
-    with the links as given."""
+def abs_source(path: Path) -> str:
+    """A source as the batch's records give it (failures.csv's ``source``, batch.json): absolute,
+    since a cron job's working folder is not recorded, with the links as given."""
     return str(Path(path).absolute())
 
 
@@ -105,7 +105,7 @@ def write_batch_traits(out: Path, items: list[BatchItem], ran: list[BatchItem], 
     runs, prov, without = [], [], []
     ran_ids = {id(it) for it in ran}
     for it in items:
-        entry = {"source": _abs(it.source), "out": it.out.name}
+        entry = {"source": abs_source(it.source), "out": it.out.name}
         if id(it) not in ran_ids:
             prov.append({**entry, "ran": False, "problem": it.problem})
             continue
@@ -140,7 +140,7 @@ def lost_frames(run_out: Path) -> str | None:
         n = int((fails["stage"] != "extract").sum()) if "stage" in fails.columns else len(fails)
     except (OSError, ValueError):
         n = "some"
-    return f"{n} frame(s) or file(s) failed or were skipped: see {Path(run_out) / 'failures.csv'}" if n else None
+    return f"{n} frame(s) or file(s) failed or were skipped: see {abs_source(Path(run_out) / 'failures.csv')}" if n else None
 
 
 @dataclass
@@ -155,6 +155,7 @@ class BatchItem:
     problem: str | None = None
     warning: str | None = None
     stage: str = "extract"
+    positions: str = "its frames.csv"     # where its positions along the row come from, for a message
 
 
 def run_batch(items: list[BatchItem], out: Path, stage: str, noun: str,
@@ -172,32 +173,34 @@ def run_batch(items: list[BatchItem], out: Path, stage: str, noun: str,
     worst = 0
     for it in items:
         if it.run is None:
-            failed.append((_abs(it.source), it.stage, it.problem or "not run"))
+            failed.append((abs_source(it.source), it.stage, it.problem or "not run"))
             continue
         if it.warning:
-            failed.append((_abs(it.source), it.stage, it.warning))
+            failed.append((abs_source(it.source), it.stage, it.warning))
             worst = max(worst, EXIT_FAILED_FRAMES)
         try:
             code = it.run()
         except PhenoError as exc:
-            failed.append((_abs(it.source), stage, str(exc)))
+            failed.append((abs_source(it.source), stage, str(exc)))
             it.problem = str(exc)
             err(f"phenocli: {exc} (skipped)")
             continue
         worst = max(worst, code)
         ran.append(it)
         if code and (lost := lost_frames(it.out)):
-            failed.append((_abs(it.source), stage, lost))
+            failed.append((abs_source(it.source), stage, lost))
     config = {"batch_of": f"{noun}s", "pipeline": stage,
               "input": str(Path(source).absolute()) if source is not None else None}
     traits, without = write_batch_traits(out, items, ran, config, err)
     if counts and without:
-        why = "no traits (no frame positions in its frames.csv, or no stalk with a depth: see {})"
+        def why(it: BatchItem) -> str:
+            return (f"no traits: no positions along the row ({it.positions}), or no stalk with a depth "
+                    f"(see {abs_source(Path(it.out) / 'frames.csv')})")
         if traits is not None:
-            failed += [(_abs(it.source), stage, why.format(Path(it.out) / "frames.csv")) for it in without]
+            failed += [(abs_source(it.source), stage, why(it)) for it in without]
         else:
             err(f"phenocli: note: no run gave traits, so there is no {Path(out) / BATCH_TRAITS}: "
-                + why.format(Path(without[0].out) / "frames.csv"))
+                f"{without[0].source}: {why(without[0])}")
     path = write_batch_failures(out, failed)
     echo(f"{len(ran)} of {len(items)} {noun}(s) processed → {out}")
     for p in (traits, path, Path(out) / BATCH_PROVENANCE):

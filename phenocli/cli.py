@@ -73,7 +73,7 @@ def _run(pipeline_ref: str, input: Path, out: Path, calib, detections, sets, for
          extra: list[tuple[str, str, object]] | None = None, bag_opts=None, label: str | None = None) -> None:
     """Run a pipeline on a frame folder, on each frame folder of a drive, or on each bag an input
     stands for (extracted first)."""
-    from .bags.batch import bag_inputs, check_out, dry_run_lines, prepare_bags
+    from .bags.batch import BAG_POSITIONS, bag_inputs, check_out, dry_run_lines, prepare_bags
     from .batch import BatchItem, run_batch
     from .inputs import row_folders
     from .pipeline import load_pipeline, parse_override
@@ -111,7 +111,8 @@ def _run(pipeline_ref: str, input: Path, out: Path, calib, detections, sets, for
                         f"(e.g. {beside[0].name}): give each as INPUT")
             if dry_run:
                 check_out(out, single, probe=False)
-                plan = dry_run_lines(bags, out, bag_opts, single, needs_calibration=pipeline.reads_depth)
+                plan = dry_run_lines(bags, out, bag_opts, single, needs_calibration=pipeline.reads_depth,
+                                     counts=pipeline.params("count") is not None)
                 typer.echo("\n".join(plan.lines))
                 if plan.exit_code:
                     raise typer.Exit(plan.exit_code)
@@ -131,7 +132,7 @@ def _run(pipeline_ref: str, input: Path, out: Path, calib, detections, sets, for
                     raise typer.Exit(max(code, EXIT_FAILED_FRAMES))
                 return
             items = [BatchItem(r.bag, r.out, None if r.frames is None else run_bag(r), r.problem or "no frames",
-                               r.warning) for r in runs]
+                               r.warning, positions=BAG_POSITIONS) for r in runs]
             noun = "bag"
     except PhenoError as exc:
         _fatal(exc)
@@ -173,6 +174,14 @@ def _row_items(pipeline, drive: Path, rows: list[Path], out: Path, calib, detect
                 ran += 1
             except PhenoError as exc:
                 typer.echo(f"phenocli: {exc} (would be skipped)", err=True)
+        # as the batch records a counting row without positions while others have them
+        placed = [row for row in rows if (row / "frames.csv").is_file()]
+        if pipeline.params("count") is not None and 0 < len(placed) < len(rows):
+            for row in rows:
+                if row not in placed:
+                    typer.echo(f"phenocli: {row}: no frames.csv, so no traits where the other rows have them "
+                               "(would be recorded in OUT/failures.csv)", err=True)
+            worst = max(worst, EXIT_FAILED_FRAMES)
         if ran < len(rows):
             worst = EXIT_FAILED_FRAMES if ran else EXIT_BAD_INPUT
         if worst:
@@ -183,7 +192,8 @@ def _row_items(pipeline, drive: Path, rows: list[Path], out: Path, calib, detect
     def run_row(row):
         return lambda: _run_folder(pipeline, row, out / row.name, calib_of[row], detections, force, False, overlays,
                                    quiet, exit=False, label=label)
-    return [BatchItem(row, out / row.name, run_row(row)) for row in rows]
+    return [BatchItem(row, out / row.name, run_row(row),
+                      positions=f"{(row / 'frames.csv').absolute()} is missing or gives none") for row in rows]
 
 
 def _run_folder(pipeline, input: Path, out: Path, calib, detections, force, dry_run, overlays, quiet,

@@ -128,7 +128,7 @@ def bag_pair_check(params: dict):
         except (PhenoError, FrameError):
             return
         if pair[0].shape == pair[1].shape and (problem := swap_problem(pair[0], pair[1], params)):
-            raise PhenoError(None, f"{problem} in its first frame: are the --left and --right topics swapped? (its "
+            raise PhenoError(None, f"{problem} in the first frame extracted: are the --left and --right topics swapped? (its "
                                    "extraction was stopped there)")
     return check
 

@@ -1141,7 +1141,7 @@ def test_a_bag_with_its_stereo_topics_swapped_stops_at_its_first_frame(tmp_path)
     r = CliRunner().invoke(app, ["disparity", str(bag), "--out", str(tmp_path / "out"), "-q"])
     assert r.exit_code == 2, r.output
     assert f"{bag}: the stereo pair matches far better with left and right swapped" in r.output
-    assert "in its first frame: are the --left and --right topics swapped? (its extraction was stopped there)" in r.output
+    assert "in the first frame extracted: are the --left and --right topics swapped? (its extraction was stopped there)" in r.output
     assert len(list((tmp_path / "out" / "frames" / "left").iterdir())) == 1      # not the other three
     # named the right way round, the same bag runs
     r = CliRunner().invoke(app, ["disparity", str(bag), "--out", str(tmp_path / "out"), "-q",
@@ -1151,3 +1151,17 @@ def test_a_bag_with_its_stereo_topics_swapped_stops_at_its_first_frame(tmp_path)
     # detect matches no stereo: it does not check, and runs on the images as named
     r = CliRunner().invoke(app, ["detect", str(bag), "--out", str(tmp_path / "det"), "-q"])
     assert r.exit_code == 0, r.output
+
+
+def test_a_folder_of_bags_one_without_positions_is_recorded_and_its_dry_run_says_so(tmp_path):
+    drives = tmp_path / "drives"
+    drives.mkdir()
+    fr = frames(2)
+    write_stereo_bag(drives / "a.bag", fr, storage="ros1", cameras=cameras(),
+                     odometry=[(f.stamp_ns, 0.1 * i, 0.0) for i, f in enumerate(fr)])
+    write_stereo_bag(drives / "b.bag", frames(2, seed=1), storage="ros1", cameras=cameras())   # no odometry
+    dry = CliRunner().invoke(app, ["count", str(drives), "--out", str(tmp_path / "o"), "-q", "--dry-run"])
+    assert dry.exit_code == 1 and "(no position topic: no traits)" in dry.output, dry.output
+    assert dry.output.count("(no position topic") == 1
+    # detect counts nothing: no traits are expected of either
+    assert CliRunner().invoke(app, ["detect", str(drives), "--out", str(tmp_path / "d"), "--dry-run"]).exit_code == 0

@@ -125,15 +125,19 @@ def test_a_batch_gathers_its_rows_traits_in_one_table_with_their_provenance(tmp_
     # a row that runs but has no positions, while the others have: its frames.csv was forgotten,
     # and its row would be missing from the table unnoticed, so it is recorded
     (drive / "row_c" / "frames.csv").unlink()
+    dry = invoke("width", drive, "-d", coco, "-o", out, "-q", "--dry-run")
+    assert dry.exit_code == 1 and f"{drive / 'row_c'}: no frames.csv, so no traits" in dry.output, dry.output
     r = invoke("width", drive, "-d", coco, "-o", out, "-q")
     assert r.exit_code == 1, r.output
     fail = pd.read_csv(out / "failures.csv")
     assert fail["source"].tolist() == [str(tmp_path / "drive" / "row_c")]
-    assert "no traits (no frame positions" in fail.loc[0, "problem"]
+    assert (f"no traits: no positions along the row ({tmp_path / 'drive' / 'row_c' / 'frames.csv'} is missing"
+            in fail.loc[0, "problem"])
     assert list(pd.read_csv(out / "traits.csv", dtype={"run": str})["run"].unique()) == ["row_a", "row_b"]
     # rows measured for widths alone, none with positions: said, not held against the night
     for row in ("row_a", "row_b"):
         (drive / row / "frames.csv").unlink()
+    assert invoke("width", drive, "-d", coco, "-o", out, "-q", "--dry-run").exit_code == 0
     r = invoke("width", drive, "-d", coco, "-o", out, "-q")
     assert r.exit_code == 0 and "no run gave traits" in r.output, r.output
     assert not (out / "traits.csv").exists() and not (out / "failures.csv").exists()

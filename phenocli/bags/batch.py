@@ -25,6 +25,20 @@ if TYPE_CHECKING:
     from ..runner import DryRun
 
 
+BAG_POSITIONS = "the bag has no usable position topic: NavSatFix, Odometry or tf"
+
+
+def has_position_topic(info, opts: ExtractOptions) -> bool:
+    """Whether the bag has a topic its positions along the row could come from, as ``--position``
+    allows (whether it gives two usable samples is known only by reading it)."""
+    from .topics import NAVSAT, ODOMETRY, TF, TF_OLD, first_of
+    if opts.position == "none":
+        return False
+    found = {"navsat": first_of(info, NAVSAT), "odometry": first_of(info, ODOMETRY),
+             "tf": first_of(info, TF) or first_of(info, TF_OLD)}
+    return bool(found[opts.position]) if opts.position in found else any(found.values())
+
+
 def bag_inputs(path: Path) -> list[Path] | None:
     """The bags an input stands for: [path] for a bag, the bags inside a folder that holds no
     stereo frames itself, or None when the input is an ordinary frame folder."""
@@ -130,20 +144,22 @@ def prepare_bags(bags: list[Path], out: Path, opts: ExtractOptions, single: bool
 
 
 def dry_run_lines(bags: list[Path], out: Path, opts: ExtractOptions, single: bool,
-                  needs_calibration: bool = True) -> DryRun:
+                  needs_calibration: bool = True, counts: bool = False) -> DryRun:
     """What a run would extract from each bag, without extracting anything, and the exit code the
     run would have as far as opening the bags tells: 2 when no bag could be run, 1 when some could
     not or one is damaged (its frames up to the damage would be run), else 0. The checks are those
     the run makes before it decodes an image: the options, an OUT a bag's run may not write into,
     the topics, ``--start`` against the bag's span, and (for a pipeline that reads depth and no
-    ``--calib``) a CameraInfo topic for each camera. PhenoError for bad options."""
+    ``--calib``) a CameraInfo topic for each camera; for a pipeline that ``counts``, a folder of
+    bags where some have a position topic and some not (those would give no traits, and be
+    recorded). PhenoError for bad options."""
     from ..runner import DryRun
     from .extract import check_start
     from .reader import Bag
     from .topics import camera_info_for, choose_stereo
     if errs := opts.check():
         raise PhenoError(None, "; ".join(errs))
-    lines, skipped, damaged = [], 0, 0
+    lines, skipped, damaged, placed = [], 0, 0, []
     for bag, name in zip(bags, run_names(bags)):
         run_out = out if single else out / name
         try:
@@ -157,6 +173,9 @@ def dry_run_lines(bags: list[Path], out: Path, opts: ExtractOptions, single: boo
                 n = b.info.topics[left].count
                 line = (f"bag {bag}: {b.info.kind} {b.info.storage}; stereo {left} + {right} "
                         f"({'?' if n is None else n} left images) -> would extract into {run_out / 'frames'}")
+                placed.append(has_position_topic(b.info, opts))
+                if counts and not placed[-1]:
+                    line += " (no position topic: no traits)"
                 damage = b.damage or next((x for x in b.info.notes if x.startswith("damaged")), None)
                 if damage:
                     damaged += 1
@@ -165,5 +184,6 @@ def dry_run_lines(bags: list[Path], out: Path, opts: ExtractOptions, single: boo
         except PhenoError as exc:
             lines.append(f"bag {bag}: skipped: {exc}")
             skipped += 1
-    code = EXIT_BAD_INPUT if skipped == len(bags) else EXIT_FAILED_FRAMES if skipped or damaged else 0
+    mixed = counts and not single and any(placed) and not all(placed)
+    code = EXIT_BAD_INPUT if skipped == len(bags) else EXIT_FAILED_FRAMES if skipped or damaged or mixed else 0
     return DryRun(lines, code)

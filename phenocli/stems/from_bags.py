@@ -15,7 +15,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from ..bags.batch import bag_inputs, claim_bags_out, extraction_losses, run_names
-from ..batch import write_batch_failures
+from ..batch import abs_source, write_batch_failures
 from ..bags.camera import extract_camera
 from ..bags.extract import ExtractOptions
 from ..errors import PhenoError
@@ -86,7 +86,7 @@ def run_stems_on_bags(bags: list[Path], single: bool, out: Path, opts: ExtractOp
             if lost:
                 run.warning = f"{bag}: {'; '.join(lost)}; the {ext.frames} image(s) extracted were processed"
                 log(f"phenocli: {run.warning}")
-                batch_rows.append((str(bag), "extract", run.warning))
+                batch_rows.append((abs_source(bag), "extract", run.warning))
             source = {"bag": str(Path(bag).resolve()), "topic": ext.left_topic,
                       "extract_json": str((run_out / "frames" / "extract.json").resolve()),
                       "damage": ext.damage, "not_extracted": len(ext.failures)}
@@ -97,7 +97,7 @@ def run_stems_on_bags(bags: list[Path], single: bool, out: Path, opts: ExtractOp
             if single:
                 raise
             run.problem = str(exc)
-            batch_rows.append((str(bag), stage, str(exc)))
+            batch_rows.append((abs_source(bag), stage, str(exc)))
             log(f"phenocli: {exc} (skipped)")
         done(run)
     if not single:
