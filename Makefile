@@ -32,7 +32,7 @@ example: $(STAMP)
 	$(VENV)/bin/phenocli width $(EXAMPLE) --out out/example-width --overlays
 	$(VENV)/bin/phenocli count $(EXAMPLE) --out out/example-count
 	$(VENV)/bin/phenocli evaluate out/example-width --truth $(EXAMPLE)/truth/coco.json --row $(EXAMPLE)/truth/row.csv
-	@echo "reports: out/example-width/{stalks,frames,plots}.csv, overlays in out/example-width/overlays/,"
+	@echo "reports: out/example-width/{stalks,frames,plots,traits}.csv, overlays in out/example-width/overlays/,"
 	@echo "         figures against the truth in out/example-width/evaluation/"
 
 test: $(STAMP)

@@ -190,7 +190,7 @@ def run_batch(items: list[BatchItem], out: Path, stage: str, noun: str,
         if code and (lost := lost_frames(it.out)):
             failed.append((abs_source(it.source), stage, lost))
     config = {"batch_of": f"{noun}s", "pipeline": stage,
-              "input": str(Path(source).absolute()) if source is not None else None}
+              "input": abs_source(source) if source is not None else None}
     traits, without = write_batch_traits(out, items, ran, config, err)
     if counts and without:
         def why(it: BatchItem) -> str:
