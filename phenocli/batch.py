@@ -64,6 +64,11 @@ def abs_source(path: Path) -> str:
     return str(Path(path).absolute())
 
 
+def problem_text(exc: PhenoError) -> str:
+    """A PhenoError as a batch records it: the file at fault as an absolute path, then the problem."""
+    return f"{abs_source(exc.path)}: {exc.problem}" if exc.path is not None else exc.problem
+
+
 def _header(path: Path) -> str:
     try:
         with open(path, errors="replace") as fh:
@@ -181,8 +186,8 @@ def run_batch(items: list[BatchItem], out: Path, stage: str, noun: str,
         try:
             code = it.run()
         except PhenoError as exc:
-            failed.append((abs_source(it.source), stage, str(exc)))
-            it.problem = str(exc)
+            it.problem = problem_text(exc)
+            failed.append((abs_source(it.source), stage, it.problem))
             err(f"phenocli: {exc} (skipped)")
             continue
         worst = max(worst, code)

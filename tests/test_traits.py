@@ -107,6 +107,9 @@ def test_a_batch_gathers_its_rows_traits_in_one_table_with_their_provenance(tmp_
     assert set(runs) == {"row_a", "row_b", "row_c"}
     assert prov["config"] == {"batch_of": "folders", "pipeline": "width", "input": str(tmp_path / "drive")}
     assert not runs["row_c"]["ran"] and "no stereo pairs found" in runs["row_c"]["problem"]
+    # the file at fault is named absolutely, though the command named the drive relatively
+    assert runs["row_c"]["problem"].startswith(f"{tmp_path / 'drive' / 'row_c'}: ")
+    assert pd.read_csv(out / "failures.csv")["problem"].iloc[0].startswith(f"{tmp_path / 'drive' / 'row_c'}: ")
     stages = {k: v for st in runs["row_a"]["stages"] for k, v in st.items()}
     assert stages["width"]["height_cm"] == 30.48 and runs["row_a"]["created_utc"]
     assert runs["row_b"]["run_json_sha256"] == sha256_file(out / "row_b" / "run.json")

@@ -15,7 +15,7 @@ from typing import TYPE_CHECKING
 
 
 from ..atomic import check_out_folder
-from ..batch import begin_batch, check_batch_out, refuse_batch_out
+from ..batch import begin_batch, check_batch_out, problem_text, refuse_batch_out
 from ..errors import EXIT_BAD_INPUT, EXIT_FAILED_FRAMES, PhenoError
 from ..reports import check_out_is_a_runs
 from .extract import ExtractOptions, ExtractResult, extract
@@ -128,7 +128,7 @@ def prepare_bags(bags: list[Path], out: Path, opts: ExtractOptions, single: bool
         except PhenoError as exc:
             if single:
                 raise
-            runs.append(BagRun(bag, run_out, None, None, str(exc)))
+            runs.append(BagRun(bag, run_out, None, None, problem_text(exc)))
             log(f"phenocli: {exc} (skipped)")
             continue
         for note in res.notes:

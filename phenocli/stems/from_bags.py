@@ -15,7 +15,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from ..bags.batch import bag_inputs, claim_bags_out, extraction_losses, run_names
-from ..batch import abs_source, write_batch_failures
+from ..batch import abs_source, problem_text, write_batch_failures
 from ..bags.camera import extract_camera
 from ..bags.extract import ExtractOptions
 from ..errors import PhenoError
@@ -96,8 +96,8 @@ def run_stems_on_bags(bags: list[Path], single: bool, out: Path, opts: ExtractOp
         except PhenoError as exc:
             if single:
                 raise
-            run.problem = str(exc)
-            batch_rows.append((abs_source(bag), stage, str(exc)))
+            run.problem = problem_text(exc)
+            batch_rows.append((abs_source(bag), stage, run.problem))
             log(f"phenocli: {exc} (skipped)")
         done(run)
     if not single:
