@@ -11,6 +11,7 @@ recorded and the others go on; nothing the batch writes goes anywhere but OUT.
 
 from __future__ import annotations
 
+import hashlib
 import json
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -21,8 +22,9 @@ import pandas as pd
 from . import __version__
 from .atomic import atomic_write_bytes, check_out_folder
 from .errors import EXIT_BAD_INPUT, EXIT_FAILED_FRAMES, PhenoError
+from .inputs import holds_frames
 from .reports import atomic_write_csv, atomic_write_json, provenance
-from .traits import BATCH_TRAIT_COLUMNS, combine_traits, read_traits, run_provenance
+from .traits import BATCH_TRAIT_COLUMNS, combine_traits, read_traits
 
 BATCH_FAILURES = ["source", "stage", "problem"]
 BATCH_MARKER = ".phenocli/batch.json"
@@ -77,6 +79,22 @@ def _header(path: Path) -> str:
         return ""
 
 
+def check_drive_out(drive: Path, out: Path, left_only: bool) -> None:
+    """PhenoError when ``out`` cannot take a drive's rows: it is the drive, or holds frames itself."""
+    if Path(out).resolve() == Path(drive).resolve():
+        raise PhenoError(out, "--out is the input folder: give another")
+    if holds_frames(out, left_only=left_only):
+        raise PhenoError(out, "--out holds frames (a row folder?): give another")
+
+
+def row_calibrations(drive: Path, rows: list[Path], calib: Path | None) -> dict[Path, Path | None]:
+    """Per row, the calibration its run is given: ``calib`` (--calib) when set, else the row's own
+    (None: its run reads ROW/calibration/), else the drive's ``calibration/`` when there is one."""
+    shared = Path(drive) / "calibration"
+    return {row: calib if calib is not None or (row / "calibration").exists() or not shared.exists() else shared
+            for row in rows}
+
+
 def begin_batch(out: Path, kind: str) -> None:
     """Check ``out`` (:func:`check_batch_out`) and mark it as a batch of ``kind`` ("folders", "bags").
     The last batch's traits.csv, batch.json and failures.csv go: its runs are about to be redone,
@@ -99,31 +117,38 @@ def write_batch_failures(out: Path, rows: list[tuple[str, str, str]]) -> Path | 
     return path
 
 
-def write_batch_traits(out: Path, items: list[BatchItem], ran: list[BatchItem], config: dict,
-                       err: Callable[[str], None]) -> tuple[Path | None, list[BatchItem]]:
-    """OUT/traits.csv: the traits.csv of each run in ``ran`` (those of ``items`` this batch ran; in
-    order), with the run's folder name as ``run``; then OUT/batch.json, the provenance of every
-    item (``config``: what the batch ran): for one that ran, its run.json's sha256, settings,
-    weights and calibration; for one that did not, why. Returns (traits.csv's path, or None and no
-    stale file when no run wrote traits; the runs in ``ran`` without traits). A run's traits.csv
-    that cannot be read is said on ``err`` and counts as none."""
+def lacks_traits_beside_others(has: list[bool]) -> bool:
+    """Whether some of a counting batch's runs give traits (or would: they have positions) and
+    others do not: a row whose frames.csv was forgotten would drop out of OUT/traits.csv unnoticed,
+    so it is recorded. When none do (widths measured without positions), nothing is amiss."""
+    return any(has) and not all(has)
+
+
+def write_batch_reports(out: Path, items: list[BatchItem], config: dict,
+                        err: Callable[[str], None]) -> tuple[Path | None, list[BatchItem]]:
+    """OUT/traits.csv: the traits.csv of each item this batch ran (``BatchItem.ran``; in order), with
+    the run's folder name as ``run``; then OUT/batch.json, the provenance of every item
+    (``config``: what the batch ran): for one that ran, its run.json's sha256, settings, weights and
+    calibration; for one that did not, why. Returns (traits.csv's path, or None and no stale file
+    when no run wrote traits; the items that ran without traits). A run's traits.csv that cannot
+    be read is said on ``err`` and counts as none."""
     runs, prov, without = [], [], []
-    ran_ids = {id(it) for it in ran}
     for it in items:
         entry = {"source": abs_source(it.source), "out": it.out.name}
-        if id(it) not in ran_ids:
+        if not it.ran:
             prov.append({**entry, "ran": False, "problem": it.problem})
             continue
         path = Path(it.out) / "traits.csv"
-        prov.append({**entry, "ran": True, **run_provenance(Path(it.out).absolute()), "traits": path.is_file()})
+        table = None
         if path.is_file():
             try:
-                runs.append((it.out.name, read_traits(path)))
-                continue
+                table = read_traits(path)
+                runs.append((it.out.name, table))
             except (OSError, ValueError) as exc:
                 err(f"phenocli: {path}: cannot be read ({exc}): left out of {Path(out) / BATCH_TRAITS}")
-                prov[-1]["traits"] = False
-        without.append(it)
+        prov.append({**entry, "ran": True, **_run_provenance(Path(it.out).absolute()), "traits": table is not None})
+        if table is None:
+            without.append(it)
     target = Path(out) / BATCH_TRAITS
     if runs:
         atomic_write_csv(combine_traits(runs), target)
@@ -135,6 +160,29 @@ def write_batch_traits(out: Path, items: list[BatchItem], ran: list[BatchItem], 
     # written last: a batch.json names a finished batch, and its traits.csv is that batch's
     atomic_write_json(record, Path(out) / BATCH_PROVENANCE)
     return (target if runs else None), without
+
+
+def _run_provenance(run_out: Path) -> dict:
+    """What a batch records of one run it combined: its run.json and that file's sha256, when it
+    was made, the phenocli version, the pipeline and its settings, and the sha256 of the weights
+    and calibration files it used (empty where run.json cannot be read)."""
+    path = Path(run_out) / "run.json"
+    try:
+        data = path.read_bytes()
+        run = json.loads(data)
+    except (OSError, ValueError):
+        return {}
+    cal = run.get("calibration") or {}
+    return {
+        "run_json": str(path),
+        "run_json_sha256": hashlib.sha256(data).hexdigest(),
+        "phenocli_version": run.get("phenocli_version"),
+        "created_utc": run.get("created_utc"),
+        "pipeline": (run.get("config") or {}).get("name"),
+        "stages": (run.get("config") or {}).get("stages"),   # the settings: tell a 25 cm run from a 30.48 one
+        "weights_sha256": {k: v.get("sha256") for k, v in (run.get("weights") or {}).items()},
+        "calibration_sha256": cal.get("sha256"),
+    }
 
 
 def lost_frames(run_out: Path) -> str | None:
@@ -161,6 +209,7 @@ class BatchItem:
     warning: str | None = None
     stage: str = "extract"
     positions: str = "its frames.csv"     # where its positions along the row come from, for a message
+    ran: bool = False                     # set by run_batch once its run returned
 
 
 def run_batch(items: list[BatchItem], out: Path, stage: str, noun: str,
@@ -174,7 +223,6 @@ def run_batch(items: list[BatchItem], out: Path, stage: str, noun: str,
     forgotten) is recorded too: its row would be missing from OUT/traits.csv. When no run gives
     traits (rows without positions, measured for widths alone) that is said, not recorded."""
     failed: list[tuple[str, str, str]] = []
-    ran: list[BatchItem] = []
     worst = 0
     for it in items:
         if it.run is None:
@@ -191,23 +239,24 @@ def run_batch(items: list[BatchItem], out: Path, stage: str, noun: str,
             err(f"phenocli: {exc} (skipped)")
             continue
         worst = max(worst, code)
-        ran.append(it)
+        it.ran = True
         if code and (lost := lost_frames(it.out)):
             failed.append((abs_source(it.source), stage, lost))
     config = {"batch_of": f"{noun}s", "pipeline": stage,
               "input": abs_source(source) if source is not None else None}
-    traits, without = write_batch_traits(out, items, ran, config, err)
+    traits, without = write_batch_reports(out, items, config, err)
     if counts and without:
         def why(it: BatchItem) -> str:
             return (f"no traits: no positions along the row ({it.positions}), or no stalk with a depth "
                     f"(see {abs_source(Path(it.out) / 'frames.csv')})")
-        if traits is not None:
+        if traits is not None:      # others gave traits: lacks_traits_beside_others, as the dry runs foresee it
             failed += [(abs_source(it.source), stage, why(it)) for it in without]
         else:
             err(f"phenocli: note: no run gave traits, so there is no {Path(out) / BATCH_TRAITS}: "
                 f"{without[0].source}: {why(without[0])}")
     path = write_batch_failures(out, failed)
-    echo(f"{len(ran)} of {len(items)} {noun}(s) processed → {out}")
+    ran = sum(it.ran for it in items)
+    echo(f"{ran} of {len(items)} {noun}(s) processed → {out}")
     for p in (traits, path, Path(out) / BATCH_PROVENANCE):
         if p is not None:
             echo(f"  wrote {p}")

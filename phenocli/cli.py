@@ -148,15 +148,11 @@ def _row_items(pipeline, drive: Path, rows: list[Path], out: Path, calib, detect
     ``calibration/`` where it has none of its own and no --calib is given; None for a dry run,
     after listing what it would run (exiting as the batch would: 1 when a row would fail or lose
     frames, 2 when none could be run). PhenoError for an OUT that is the drive or holds frames."""
-    from .batch import BatchItem, begin_batch, check_batch_out
-    from .inputs import holds_frames
-    if out.resolve() == drive.resolve():
-        raise PhenoError(out, "--out is the input folder: give another")
-    if holds_frames(out, left_only=not pipeline.reads_depth):
-        raise PhenoError(out, "--out holds frames (a row folder?): give another")
+    from .batch import (BatchItem, begin_batch, check_batch_out, check_drive_out, lacks_traits_beside_others,
+                        row_calibrations)
+    check_drive_out(drive, out, left_only=not pipeline.reads_depth)
     shared = drive / "calibration"
-    calib_of = {row: calib if calib is not None or (row / "calibration").exists() or not shared.exists()
-                else shared for row in rows}
+    calib_of = row_calibrations(drive, rows, calib)
     if dry_run:
         check_batch_out(out, probe=False)
         names = {r.name for r in rows}
@@ -174,11 +170,10 @@ def _row_items(pipeline, drive: Path, rows: list[Path], out: Path, calib, detect
                 ran += 1
             except PhenoError as exc:
                 typer.echo(f"phenocli: {exc} (would be skipped)", err=True)
-        # as the batch records a counting row without positions while others have them
-        placed = [row for row in rows if (row / "frames.csv").is_file()]
-        if pipeline.params("count") is not None and 0 < len(placed) < len(rows):
-            for row in rows:
-                if row not in placed:
+        placed = [(row / "frames.csv").is_file() for row in rows]
+        if pipeline.params("count") is not None and lacks_traits_beside_others(placed):
+            for row, has in zip(rows, placed):
+                if not has:
                     typer.echo(f"phenocli: {row}: no frames.csv, so no traits where the other rows have them "
                                "(would be recorded in OUT/failures.csv)", err=True)
             worst = max(worst, EXIT_FAILED_FRAMES)

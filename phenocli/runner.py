@@ -749,18 +749,18 @@ class Run:
         self.result.outputs.append(self.out / "run.json")
         return self.result
 
-    def _dry_disparity(self, f: Frame) -> str:
+    def _dry_disparity(self, f: Frame) -> tuple[str, bool]:
         """Where a frame's disparity would come from, as :meth:`_disparity` decides ('' when the
-        pipeline reads none)."""
+        pipeline reads none), and whether the frame would fail for want of one."""
         if not self.pipeline.reads_depth:
-            return ""
+            return "", False
         if f.disparity or f.depth:
-            return "disparity from input"
+            return "disparity from input", False
         if self.pipeline.params("disparity") is not None:
-            return "disparity computed" if not self._is_done("disparity", f) else "disparity of an earlier run"
+            return ("disparity computed" if not self._is_done("disparity", f) else "disparity of an earlier run"), False
         if self._disparity_out(f).exists():
-            return "disparity cached by an earlier run (used if made from these images and calibration)"
-        return "no disparity: will fail (no disparity/ or depth/ file, and no disparity stage)"
+            return "disparity cached by an earlier run (used if made from these images and calibration)", False
+        return "no disparity: will fail (no disparity/ or depth/ file, and no disparity stage)", True
 
     def dry_run(self) -> DryRun:
         cal = ("no calibration (images as they are)" if self.calib.form == FORM_NONE else
@@ -772,11 +772,12 @@ class Run:
         for f in self.disc.frames:
             finished = {n for n in per_frame if self._is_done(n, f)}
             done = per_frame and len(finished) == len(per_frame)
-            src = self._dry_disparity(f)
+            src, no_disparity = self._dry_disparity(f)
             dets = "" if self.detections is None else f"{len(self.detections.get(f.name, []))} detection(s)"
-            if self.det_sizes is not None and f.name not in self.det_sizes:
+            unlisted = self.det_sizes is not None and f.name not in self.det_sizes
+            if unlisted:
                 dets = "not in the detections file's images: will fail"
-            failing += not done and ("will fail" in src or "will fail" in dets)
+            failing += not done and (no_disparity or unlisted)
             # after a settings change: which stages' outputs stay (a new width height keeps the masks)
             # (the disparity's and a detections file's own source are said beside)
             kept = [n for n in per_frame if n in finished and n != "disparity"

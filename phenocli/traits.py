@@ -8,8 +8,6 @@ two runs having to agree on which traits they measured.
 
 from __future__ import annotations
 
-import hashlib
-import json
 import math
 from pathlib import Path
 
@@ -67,26 +65,3 @@ def combine_traits(runs: list[tuple[str, pd.DataFrame]]) -> pd.DataFrame:
     if not tables:
         return pd.DataFrame(columns=BATCH_TRAIT_COLUMNS)
     return pd.concat(tables, ignore_index=True)
-
-
-def run_provenance(run_out: Path) -> dict:
-    """What a batch records of one run it combined: its run.json and that file's sha256, when it
-    was made, the phenocli version, the pipeline and its settings, and the sha256 of the weights
-    and calibration files it used (empty where run.json cannot be read)."""
-    path = Path(run_out) / "run.json"
-    try:
-        data = path.read_bytes()
-        run = json.loads(data)
-    except (OSError, ValueError):
-        return {}
-    cal = run.get("calibration") or {}
-    return {
-        "run_json": str(path),
-        "run_json_sha256": hashlib.sha256(data).hexdigest(),
-        "phenocli_version": run.get("phenocli_version"),
-        "created_utc": run.get("created_utc"),
-        "pipeline": (run.get("config") or {}).get("name"),
-        "stages": (run.get("config") or {}).get("stages"),   # the settings: tell a 25 cm run from a 30.48 one
-        "weights_sha256": {k: v.get("sha256") for k, v in (run.get("weights") or {}).items()},
-        "calibration_sha256": cal.get("sha256"),
-    }

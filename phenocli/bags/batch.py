@@ -15,7 +15,7 @@ from typing import TYPE_CHECKING
 
 
 from ..atomic import check_out_folder
-from ..batch import begin_batch, check_batch_out, problem_text, refuse_batch_out
+from ..batch import begin_batch, check_batch_out, lacks_traits_beside_others, problem_text, refuse_batch_out
 from ..errors import EXIT_BAD_INPUT, EXIT_FAILED_FRAMES, PhenoError
 from ..reports import check_out_is_a_runs
 from .extract import ExtractOptions, ExtractResult, extract
@@ -31,12 +31,11 @@ BAG_POSITIONS = "the bag has no usable position topic: NavSatFix, Odometry or tf
 def has_position_topic(info, opts: ExtractOptions) -> bool:
     """Whether the bag has a topic its positions along the row could come from, as ``--position``
     allows (whether it gives two usable samples is known only by reading it)."""
-    from .topics import NAVSAT, ODOMETRY, TF, TF_OLD, first_of
-    if opts.position == "none":
-        return False
-    found = {"navsat": first_of(info, NAVSAT), "odometry": first_of(info, ODOMETRY),
-             "tf": first_of(info, TF) or first_of(info, TF_OLD)}
-    return bool(found[opts.position]) if opts.position in found else any(found.values())
+    from .topics import position_topics
+    found = position_topics(info)
+    if opts.position == "auto":
+        return any(found.values())
+    return bool(found.get(opts.position))
 
 
 def bag_inputs(path: Path) -> list[Path] | None:
@@ -184,6 +183,6 @@ def dry_run_lines(bags: list[Path], out: Path, opts: ExtractOptions, single: boo
         except PhenoError as exc:
             lines.append(f"bag {bag}: skipped: {exc}")
             skipped += 1
-    mixed = counts and not single and any(placed) and not all(placed)
+    mixed = counts and not single and lacks_traits_beside_others(placed)
     code = EXIT_BAD_INPUT if skipped == len(bags) else EXIT_FAILED_FRAMES if skipped or damaged or mixed else 0
     return DryRun(lines, code)

@@ -321,9 +321,7 @@ def _track(bag: Bag, opts: ExtractOptions, res: ExtractResult):
     (None, 'none'): the first source the bag has (auto) that gives two usable samples, each read
     only when the ones before it failed."""
     info = bag.info
-    topics = {"navsat": tp.first_of(info, tp.NAVSAT), "odometry": tp.first_of(info, tp.ODOMETRY),
-              "tf": "/tf" if info.topics.get("/tf") and info.topics["/tf"].count != 0
-              else (tp.first_of(info, tp.TF) or tp.first_of(info, tp.TF_OLD))}
+    topics = tp.position_topics(info)
     order = ["navsat", "odometry", "tf"] if opts.position == "auto" else [opts.position]
     for source in order:
         if not topics[source]:

@@ -190,6 +190,14 @@ def first_of(info: BagInfo, msgtype: str) -> str | None:
     return names[0] if names else None
 
 
+def position_topics(info: BagInfo) -> dict[str, str | None]:
+    """{'navsat', 'odometry', 'tf'}: the topic each position source would be read from, or None
+    (tf: ``/tf`` when it holds messages, else the first TF topic)."""
+    tf = info.topics.get("/tf")
+    return {"navsat": first_of(info, NAVSAT), "odometry": first_of(info, ODOMETRY),
+            "tf": "/tf" if tf and tf.count != 0 else (first_of(info, TF) or first_of(info, TF_OLD))}
+
+
 def summary_rows(info: BagInfo, stereo: tuple[str, str] | None, camera: str | None = None) -> list[dict]:
     """One dict per topic: topic, type, messages, rate_hz, use (what phenocli does with it; ``camera``:
     the topic phenocli stems takes, marked beside or on the stereo pair)."""
