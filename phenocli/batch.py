@@ -2,8 +2,8 @@
 
 A batch's OUT holds its runs' folders, ``.phenocli/batch.json`` (written before the first run, so a
 single run refuses the folder even after a clean batch), ``failures.csv`` (``source, stage,
-problem``): each input that could not be run, or whose run lost frames, naming that run's own
-failures.csv; ``traits.csv``, every run's traits in one long table (``run, plot_id, trait,
+problem, first_seen_utc``): each input that could not be run, or whose run lost frames, naming that
+run's own failures.csv; ``traits.csv``, every run's traits in one long table (``run, plot_id, trait,
 value, unit``; run is the run's folder in OUT), and ``batch.json``, the provenance of the runs it
 combines (each one's source, run.json sha256, weights and calibration sha256). One bad input is
 recorded and the others go on; nothing the batch writes goes anywhere but OUT.
@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import os
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -23,6 +24,7 @@ from . import __version__
 from .atomic import atomic_write_bytes, check_out_folder
 from .errors import EXIT_BAD_INPUT, EXIT_FAILED_FRAMES, PhenoError
 from .inputs import holds_frames
+from .known_failures import FIRST_SEEN, accepted_line, mark_first_seen, read_previous, utc_now
 from .reports import atomic_write_csv, atomic_write_json, provenance
 from .traits import BATCH_TRAIT_COLUMNS, combine_traits, read_traits
 
@@ -30,6 +32,7 @@ BATCH_FAILURES = ["source", "stage", "problem"]
 BATCH_MARKER = ".phenocli/batch.json"
 BATCH_TRAITS = "traits.csv"
 BATCH_PROVENANCE = "batch.json"
+BATCH_LAST_FAILURES = ".phenocli/failures.last.csv"   # the last batch's failures.csv while this one runs
 
 
 def is_batch_out(out: Path) -> bool:
@@ -51,7 +54,8 @@ def check_batch_out(out: Path, probe: bool = True) -> None:
     check_out_folder(out, probe=probe)
     for name, columns in (("failures.csv", BATCH_FAILURES), (BATCH_TRAITS, BATCH_TRAIT_COLUMNS)):
         f = Path(out) / name
-        if f.is_file() and _header(f) != ",".join(columns):
+        # (failures.csv without first_seen_utc: a batch of an earlier version)
+        if f.is_file() and _header(f) not in (",".join(columns), ",".join(columns + [FIRST_SEEN])):
             raise PhenoError(f, f"is not the {name} of a batch (a folder of bags or of row folders: "
                                 f"{', '.join(columns)}), and a run would replace it: give another --out")
     f = Path(out) / BATCH_PROVENANCE
@@ -98,23 +102,44 @@ def row_calibrations(drive: Path, rows: list[Path], calib: Path | None) -> dict[
 def begin_batch(out: Path, kind: str) -> None:
     """Check ``out`` (:func:`check_batch_out`) and mark it as a batch of ``kind`` ("folders", "bags").
     The last batch's traits.csv, batch.json and failures.csv go: its runs are about to be redone,
-    and a batch stopped half-way must not leave the night before's beside them."""
+    and a batch stopped half-way must not leave the night before's beside them. Its failures.csv is
+    kept as BATCH_LAST_FAILURES until this batch writes its own (:func:`write_batch_failures`), which
+    takes each problem's first_seen_utc from it (a batch stopped before then keeps it for the next)."""
     check_batch_out(out)
     atomic_write_bytes(Path(out) / BATCH_MARKER,
                        json.dumps({"phenocli_version": __version__, "batch_of": kind}).encode())
-    for name in (BATCH_PROVENANCE, BATCH_TRAITS, "failures.csv"):
+    if (Path(out) / "failures.csv").is_file():
+        os.replace(Path(out) / "failures.csv", Path(out) / BATCH_LAST_FAILURES)
+    for name in (BATCH_PROVENANCE, BATCH_TRAITS):
         (Path(out) / name).unlink(missing_ok=True)
 
 
-def write_batch_failures(out: Path, rows: list[tuple[str, str, str]]) -> Path | None:
-    """OUT/failures.csv (source, stage, problem) of a batch; None (and no stale file) when nothing failed."""
-    path = Path(out) / "failures.csv"
+def listed_sources(out: Path, single: bool = False) -> set[str]:
+    """What a dry run with --accept-known takes as known: the sources (files) named in OUT's
+    failures.csv, a batch's (or the last batch's, kept while a batch runs: BATCH_LAST_FAILURES)
+    or, ``single``, one run's. A foreseen problem of a source listed there is taken as seen before:
+    its exact text is known only once the run has it."""
+    out = Path(out)
+    table = read_previous(out / "failures.csv")
+    if table is None and not single:
+        table = read_previous(out / BATCH_LAST_FAILURES)
+    column = "file" if single else "source"
+    return set(table[column]) if table is not None and column in table.columns else set()
+
+
+def write_batch_failures(out: Path, rows: list[tuple[str, str, str]]) -> tuple[Path | None, list[bool]]:
+    """OUT/failures.csv (source, stage, problem, first_seen_utc) of a batch, or None (and no stale
+    file) when nothing failed; and for each row whether it is new: not in the last batch's
+    failures.csv (BATCH_LAST_FAILURES, see :func:`begin_batch`), whose first_seen_utc it keeps."""
+    path, last = Path(out) / "failures.csv", Path(out) / BATCH_LAST_FAILURES
     if not rows:
-        if path.exists():
-            path.unlink()
-        return None
-    atomic_write_csv(pd.DataFrame(rows, columns=BATCH_FAILURES), path)
-    return path
+        path.unlink(missing_ok=True)
+        last.unlink(missing_ok=True)
+        return None, []
+    table, new = mark_first_seen(pd.DataFrame(rows, columns=BATCH_FAILURES), read_previous(last), utc_now())
+    atomic_write_csv(table, path)
+    last.unlink(missing_ok=True)
+    return path, list(new)
 
 
 def lacks_traits_beside_others(has: list[bool]) -> bool:
@@ -214,15 +239,18 @@ class BatchItem:
 
 def run_batch(items: list[BatchItem], out: Path, stage: str, noun: str,
               echo: Callable[[str], None], err: Callable[[str], None], counts: bool = False,
-              source: Path | None = None) -> int:
+              source: Path | None = None, accept_known: bool = False) -> int:
     """Run every item, recording in OUT/failures.csv each that could not be run (its problem) or
     lost frames; return the batch's exit code: 0, 1 when something was recorded and an item ran,
     2 when none ran (bad input, as for one). ``stage`` names the pipeline in the records, ``noun``
     the items in the summary line, ``source`` the batch's input in batch.json. With ``counts`` (the
     pipeline counts) a run that gives no traits while others do (a row whose frames.csv was
     forgotten) is recorded too: its row would be missing from OUT/traits.csv. When no run gives
-    traits (rows without positions, measured for widths alone) that is said, not recorded."""
+    traits (rows without positions, measured for widths alone) that is said, not recorded.
+    ``accept_known`` (the runs were given it too): what was recorded raises the exit code only
+    where it is new, a row of failures.csv the last batch did not have, or a run's new failures."""
     failed: list[tuple[str, str, str]] = []
+    by_run: set[int] = set()     # rows saying a run lost frames: that run's exit code says whether any is new
     worst = 0
     for it in items:
         if it.run is None:
@@ -230,7 +258,8 @@ def run_batch(items: list[BatchItem], out: Path, stage: str, noun: str,
             continue
         if it.warning:
             failed.append((abs_source(it.source), it.stage, it.warning))
-            worst = max(worst, EXIT_FAILED_FRAMES)
+            if not accept_known:
+                worst = max(worst, EXIT_FAILED_FRAMES)
         try:
             code = it.run()
         except PhenoError as exc:
@@ -240,7 +269,8 @@ def run_batch(items: list[BatchItem], out: Path, stage: str, noun: str,
             continue
         worst = max(worst, code)
         it.ran = True
-        if code and (lost := lost_frames(it.out)):
+        if lost := lost_frames(it.out):     # (a run exits 0 on known failures with accept_known)
+            by_run.add(len(failed))
             failed.append((abs_source(it.source), stage, lost))
     config = {"batch_of": f"{noun}s", "pipeline": stage,
               "input": abs_source(source) if source is not None else None}
@@ -254,7 +284,7 @@ def run_batch(items: list[BatchItem], out: Path, stage: str, noun: str,
         else:
             err(f"phenocli: note: no run gave traits, so there is no {Path(out) / BATCH_TRAITS}: "
                 f"{without[0].source}: {why(without[0])}")
-    path = write_batch_failures(out, failed)
+    path, new = write_batch_failures(out, failed)
     ran = sum(it.ran for it in items)
     echo(f"{ran} of {len(items)} {noun}(s) processed → {out}")
     for p in (traits, path, Path(out) / BATCH_PROVENANCE):
@@ -262,5 +292,9 @@ def run_batch(items: list[BatchItem], out: Path, stage: str, noun: str,
             echo(f"  wrote {p}")
     if path is not None:
         err(f"  {len(failed)} problem(s) recorded in {path}")
-        worst = max(worst, EXIT_FAILED_FRAMES if ran else EXIT_BAD_INPUT)
+        fresh = any(n and i not in by_run for i, n in enumerate(new))
+        if not ran or not accept_known or fresh:
+            worst = max(worst, EXIT_FAILED_FRAMES if ran else EXIT_BAD_INPUT)
+        elif not worst:
+            err(f"  {accepted_line(len(failed), path)}")
     return worst

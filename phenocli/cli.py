@@ -51,6 +51,9 @@ ForceOpt = typer.Option(False, "--force", help="Redo frames whose outputs alread
 DryOpt = typer.Option(False, "--dry-run", help="List what would be processed and what is skipped, then stop (exit 1 where frames would fail or inputs be skipped, 2 where none could run).")
 OverlayOpt = typer.Option(False, "--overlays", help="Write OUT/overlays/NAME.png showing boxes, masks and widths.")
 QuietOpt = typer.Option(False, "--quiet", "-q", help="No progress bar.")
+AcceptOpt = typer.Option(False, "--accept-known", help="Exit 0 when every failure is one OUT/failures.csv already "
+                         "held from an earlier run (still listed, with first_seen_utc): cron hears of each "
+                         "problem once, not every night.")
 LeftOpt = typer.Option(None, "--left", help="Bags: left image topic (default: found from the topic names).")
 RightOpt = typer.Option(None, "--right", help="Bags: right image topic (default: found from the topic names).")
 StartOpt = typer.Option(None, "--start", help="Bags: skip the first SECONDS of the recording.")
@@ -70,7 +73,8 @@ def _bag_options(calib, left, right, start, end, every, min_travel_m, quiet, **m
 
 
 def _run(pipeline_ref: str, input: Path, out: Path, calib, detections, sets, force, dry_run, overlays, quiet,
-         extra: list[tuple[str, str, object]] | None = None, bag_opts=None, label: str | None = None) -> None:
+         extra: list[tuple[str, str, object]] | None = None, bag_opts=None, label: str | None = None,
+         accept_known: bool = False) -> None:
     """Run a pipeline on a frame folder, on each frame folder of a drive, or on each bag an input
     stands for (extracted first)."""
     from .bags.batch import BAG_POSITIONS, bag_inputs, check_out, dry_run_lines, prepare_bags
@@ -91,9 +95,11 @@ def _run(pipeline_ref: str, input: Path, out: Path, calib, detections, sets, for
         if bags is None:
             rows = row_folders(input, left_only=left_only, out=out)
             if rows is None:
-                _run_folder(pipeline, input, out, calib, detections, force, dry_run, overlays, quiet, label=label)
+                _run_folder(pipeline, input, out, calib, detections, force, dry_run, overlays, quiet, label=label,
+                            accept_known=accept_known)
                 return
-            items = _row_items(pipeline, input, rows, out, calib, detections, force, dry_run, overlays, quiet, label)
+            items = _row_items(pipeline, input, rows, out, calib, detections, force, dry_run, overlays, quiet, label,
+                               accept_known)
             if items is None:       # a dry run: listed
                 return
             noun = "folder"
@@ -112,7 +118,7 @@ def _run(pipeline_ref: str, input: Path, out: Path, calib, detections, sets, for
             if dry_run:
                 check_out(out, single, probe=False)
                 plan = dry_run_lines(bags, out, bag_opts, single, needs_calibration=pipeline.reads_depth,
-                                     counts=pipeline.params("count") is not None)
+                                     counts=pipeline.params("count") is not None, accept_known=accept_known)
                 typer.echo("\n".join(plan.lines))
                 if plan.exit_code:
                     raise typer.Exit(plan.exit_code)
@@ -125,10 +131,11 @@ def _run(pipeline_ref: str, input: Path, out: Path, calib, detections, sets, for
             def run_bag(r):
                 return lambda: _run_folder(pipeline, r.frames, r.out, None, detections, force, False, overlays, quiet,
                                            exit=False, source_problems=[(str(r.bag), r.damage)] if r.damage else [],
-                                           label=label)
+                                           label=label, accept_known=accept_known)
             if single:
                 code = run_bag(runs[0])()
-                if code or runs[0].warning:
+                # the bag's damage is a row of its run's failures.csv: with --accept-known the run's code says if it is new
+                if code or (runs[0].warning and not accept_known):
                     raise typer.Exit(max(code, EXIT_FAILED_FRAMES))
                 return
             items = [BatchItem(r.bag, r.out, None if r.frames is None else run_bag(r), r.problem or "no frames",
@@ -137,19 +144,19 @@ def _run(pipeline_ref: str, input: Path, out: Path, calib, detections, sets, for
     except PhenoError as exc:
         _fatal(exc)
     worst = run_batch(items, out, pipeline.name, noun, typer.echo, err, counts=pipeline.params("count") is not None,
-                      source=input)
+                      source=input, accept_known=accept_known)
     if worst:
         raise typer.Exit(worst)
 
 
 def _row_items(pipeline, drive: Path, rows: list[Path], out: Path, calib, detections, force, dry_run, overlays,
-               quiet, label: str | None):
+               quiet, label: str | None, accept_known: bool = False):
     """The batch items of a drive's row folders, each run into ``OUT/NAME`` with the drive's
     ``calibration/`` where it has none of its own and no --calib is given; None for a dry run,
     after listing what it would run (exiting as the batch would: 1 when a row would fail or lose
     frames, 2 when none could be run). PhenoError for an OUT that is the drive or holds frames."""
-    from .batch import (BatchItem, begin_batch, check_batch_out, check_drive_out, lacks_traits_beside_others,
-                        row_calibrations)
+    from .batch import (BatchItem, abs_source, begin_batch, check_batch_out, check_drive_out,
+                        lacks_traits_beside_others, listed_sources, row_calibrations)
     check_drive_out(drive, out, left_only=not pipeline.reads_depth)
     shared = drive / "calibration"
     calib_of = row_calibrations(drive, rows, calib)
@@ -161,24 +168,28 @@ def _row_items(pipeline, drive: Path, rows: list[Path], out: Path, calib, detect
         if others:
             typer.echo(f"passed over (no frames): {', '.join(others)}")
         worst = ran = 0
+        known = listed_sources(out) if accept_known else set()
+        new = False     # a row that would be skipped or give no traits, and is not in OUT/failures.csv yet
         for row in rows:
             typer.echo(f"folder {row} -> {out / row.name}" + (f" (calibration {shared})" if calib_of[row] == shared
                                                               and calib is None else ""))
             try:
                 worst = max(worst, _run_folder(pipeline, row, out / row.name, calib_of[row], detections, force, True,
-                                               overlays, quiet, exit=False, label=label))
+                                               overlays, quiet, exit=False, label=label, accept_known=accept_known))
                 ran += 1
             except PhenoError as exc:
                 typer.echo(f"phenocli: {exc} (would be skipped)", err=True)
+                new = new or abs_source(row) not in known
         placed = [(row / "frames.csv").is_file() for row in rows]
         if pipeline.params("count") is not None and lacks_traits_beside_others(placed):
             for row, has in zip(rows, placed):
                 if not has:
                     typer.echo(f"phenocli: {row}: no frames.csv, so no traits where the other rows have them "
                                "(would be recorded in OUT/failures.csv)", err=True)
-            worst = max(worst, EXIT_FAILED_FRAMES)
+                    new = new or abs_source(row) not in known
+            worst = max(worst, EXIT_FAILED_FRAMES if new or not accept_known else 0)
         if ran < len(rows):
-            worst = EXIT_FAILED_FRAMES if ran else EXIT_BAD_INPUT
+            worst = max(worst, EXIT_FAILED_FRAMES if new or not accept_known else 0) if ran else EXIT_BAD_INPUT
         if worst:
             raise typer.Exit(worst)
         return None
@@ -186,17 +197,19 @@ def _row_items(pipeline, drive: Path, rows: list[Path], out: Path, calib, detect
 
     def run_row(row):
         return lambda: _run_folder(pipeline, row, out / row.name, calib_of[row], detections, force, False, overlays,
-                                   quiet, exit=False, label=label)
+                                   quiet, exit=False, label=label, accept_known=accept_known)
     return [BatchItem(row, out / row.name, run_row(row),
                       positions=f"{(row / 'frames.csv').absolute()} is missing or gives none") for row in rows]
 
 
 def _run_folder(pipeline, input: Path, out: Path, calib, detections, force, dry_run, overlays, quiet,
-                exit: bool = True, source_problems: list[tuple[str, str]] | None = None, label: str | None = None) -> int:
+                exit: bool = True, source_problems: list[tuple[str, str]] | None = None, label: str | None = None,
+                accept_known: bool = False) -> int:
     """Run ``pipeline`` on one frame folder and print what it did; return (or exit with) its exit code."""
     from .runner import RunOptions, run_pipeline
     opts = RunOptions(input=input, out=out, calib=calib, detections=detections, force=force, overlays=overlays,
-                      dry_run=dry_run, progress=not quiet, source_problems=source_problems or [], detections_label=label)
+                      dry_run=dry_run, progress=not quiet, source_problems=source_problems or [], detections_label=label,
+                      accept_known=accept_known)
     if exit:
         try:
             result = run_pipeline(pipeline, opts)
@@ -220,6 +233,9 @@ def _run_folder(pipeline, input: Path, out: Path, calib, detections, force, dry_
         if exit:
             raise typer.Exit(EXIT_FAILED_FRAMES)
         return EXIT_FAILED_FRAMES
+    if result.problems:      # all seen before, and --accept-known
+        from .known_failures import accepted_line
+        typer.echo(f"  {accepted_line(result.problems, out / 'failures.csv')}", err=True)
     return 0
 
 
@@ -227,13 +243,14 @@ def _run_folder(pipeline, input: Path, out: Path, calib, detections, force, dry_
 def run(pipeline: str = typer.Argument(..., help="Pipeline file, or a shipped pipeline's name (width, count, detect, segment, disparity)."),
         input: Path = InputArg, out: Path = OutOpt, calib: Optional[Path] = CalibOpt,
         detections: Optional[Path] = DetOpt, label: Optional[str] = LabelOpt, set: Optional[list[str]] = SetOpt,
-        force: bool = ForceOpt, dry_run: bool = DryOpt, overlays: bool = OverlayOpt, quiet: bool = QuietOpt,
+        force: bool = ForceOpt, dry_run: bool = DryOpt, overlays: bool = OverlayOpt, quiet: bool = QuietOpt, accept_known: bool = AcceptOpt,
         left: Optional[str] = LeftOpt, right: Optional[str] = RightOpt, start: Optional[float] = StartOpt,
         end: Optional[float] = EndOpt, every: int = EveryOpt, min_travel_m: float = TravelOpt,
         tolerance: float = ToleranceOpt, position: str = PositionOpt, base_frame: Optional[str] = BaseFrameOpt):
     """Run a pipeline: its stages in order over every frame of INPUT."""
     _run(pipeline, input, out, calib, detections, set, force, dry_run, overlays, quiet, label=label, bag_opts=_bag_options(calib, left, right, start, end, every, min_travel_m, quiet,
-                                                   tolerance_s=tolerance, position=position, base_frame=base_frame))
+                                                   tolerance_s=tolerance, position=position, base_frame=base_frame),
+         accept_known=accept_known)
 
 
 @app.command()
@@ -243,7 +260,7 @@ def width(input: Path = InputArg, out: Path = OutOpt, detections: Optional[Path]
           method: Optional[str] = typer.Option(None, "--method", help="tangent (viewing rays) or paper (px·Z/f)."),
           detector: Optional[Path] = DetectorOpt, segmenter: Optional[Path] = SegmenterOpt,
           rotate90: bool = Rotate90Opt, config: Optional[Path] = ConfigOpt, set: Optional[list[str]] = SetOpt, force: bool = ForceOpt,
-          dry_run: bool = DryOpt, overlays: bool = OverlayOpt, quiet: bool = QuietOpt,
+          dry_run: bool = DryOpt, overlays: bool = OverlayOpt, quiet: bool = QuietOpt, accept_known: bool = AcceptOpt,
         left: Optional[str] = LeftOpt, right: Optional[str] = RightOpt, start: Optional[float] = StartOpt,
         end: Optional[float] = EndOpt, every: int = EveryOpt, min_travel_m: float = TravelOpt,
         tolerance: float = ToleranceOpt, position: str = PositionOpt, base_frame: Optional[str] = BaseFrameOpt):
@@ -254,7 +271,8 @@ def width(input: Path = InputArg, out: Path = OutOpt, detections: Optional[Path]
     if method is not None:
         extra.append(_option_override("--method", "width", "method", method))
     _run(str(config) if config else str(shipped("width")), input, out, calib, detections, set, force, dry_run, overlays, quiet, extra, label=label, bag_opts=_bag_options(calib, left, right, start, end, every, min_travel_m, quiet,
-                                                   tolerance_s=tolerance, position=position, base_frame=base_frame))
+                                                   tolerance_s=tolerance, position=position, base_frame=base_frame),
+         accept_known=accept_known)
 
 
 @app.command()
@@ -263,7 +281,7 @@ def count(input: Path = InputArg, out: Path = OutOpt, detections: Optional[Path]
           merge_tol_m: Optional[float] = typer.Option(None, "--merge-tol-m", help="Views of one stalk agree this closely along the row (default: 0.03)."),
           detector: Optional[Path] = DetectorOpt, segmenter: Optional[Path] = SegmenterOpt,
           rotate90: bool = Rotate90Opt, config: Optional[Path] = ConfigOpt, set: Optional[list[str]] = SetOpt, force: bool = ForceOpt,
-          dry_run: bool = DryOpt, overlays: bool = OverlayOpt, quiet: bool = QuietOpt,
+          dry_run: bool = DryOpt, overlays: bool = OverlayOpt, quiet: bool = QuietOpt, accept_known: bool = AcceptOpt,
         left: Optional[str] = LeftOpt, right: Optional[str] = RightOpt, start: Optional[float] = StartOpt,
         end: Optional[float] = EndOpt, every: int = EveryOpt, min_travel_m: float = TravelOpt,
         tolerance: float = ToleranceOpt, position: str = PositionOpt, base_frame: Optional[str] = BaseFrameOpt):
@@ -272,7 +290,8 @@ def count(input: Path = InputArg, out: Path = OutOpt, detections: Optional[Path]
     if merge_tol_m is not None:
         extra.append(_option_override("--merge-tol-m", "count", "merge_tol_m", merge_tol_m))
     _run(str(config) if config else str(shipped("count")), input, out, calib, detections, set, force, dry_run, overlays, quiet, extra, label=label, bag_opts=_bag_options(calib, left, right, start, end, every, min_travel_m, quiet,
-                                                   tolerance_s=tolerance, position=position, base_frame=base_frame))
+                                                   tolerance_s=tolerance, position=position, base_frame=base_frame),
+         accept_known=accept_known)
 
 
 def _same_setting(param: str, a, b) -> bool:
@@ -305,14 +324,15 @@ def _model_overrides(detector, segmenter, rotate90) -> list[tuple[str, str, obje
 def detect(input: Path = InputArg, out: Path = OutOpt, calib: Optional[Path] = CalibOpt,
            detector: Optional[Path] = DetectorOpt, rotate90: bool = Rotate90Opt,
            config: Optional[Path] = ConfigOpt, set: Optional[list[str]] = SetOpt, force: bool = ForceOpt,
-           dry_run: bool = DryOpt, quiet: bool = QuietOpt,
+           dry_run: bool = DryOpt, quiet: bool = QuietOpt, accept_known: bool = AcceptOpt,
         left: Optional[str] = LeftOpt, right: Optional[str] = RightOpt, start: Optional[float] = StartOpt,
         end: Optional[float] = EndOpt, every: int = EveryOpt, min_travel_m: float = TravelOpt,
         tolerance: float = ToleranceOpt, position: str = PositionOpt, base_frame: Optional[str] = BaseFrameOpt):
     """Learned stalk boxes only: OUT/detections.json (COCO), which width and count read with --detections."""
     _run(str(config) if config else str(shipped("detect")), input, out, calib, None, set, force, dry_run, False, quiet,
          _model_overrides(detector, None, rotate90), bag_opts=_bag_options(calib, left, right, start, end, every, min_travel_m, quiet,
-                                                   tolerance_s=tolerance, position=position, base_frame=base_frame))
+                                                   tolerance_s=tolerance, position=position, base_frame=base_frame),
+         accept_known=accept_known)
 
 
 @app.command()
@@ -320,26 +340,28 @@ def segment(input: Path = InputArg, out: Path = OutOpt,
             detections: Path = typer.Option(..., "--detections", "-d", help="Boxes to segment (COCO or CSV)."),
             label: Optional[str] = LabelOpt, calib: Optional[Path] = CalibOpt, segmenter: Optional[Path] = SegmenterOpt,
             config: Optional[Path] = ConfigOpt, set: Optional[list[str]] = SetOpt, force: bool = ForceOpt,
-            dry_run: bool = DryOpt, quiet: bool = QuietOpt,
+            dry_run: bool = DryOpt, quiet: bool = QuietOpt, accept_known: bool = AcceptOpt,
         left: Optional[str] = LeftOpt, right: Optional[str] = RightOpt, start: Optional[float] = StartOpt,
         end: Optional[float] = EndOpt, every: int = EveryOpt, min_travel_m: float = TravelOpt,
         tolerance: float = ToleranceOpt, position: str = PositionOpt, base_frame: Optional[str] = BaseFrameOpt):
     """Add learned stalk masks to a detections file: OUT/detections.json (COCO with RLE masks)."""
     _run(str(config) if config else str(shipped("segment")), input, out, calib, detections, set, force, dry_run, False,
          quiet, _model_overrides(None, segmenter, False), label=label, bag_opts=_bag_options(calib, left, right, start, end, every, min_travel_m, quiet,
-                                                   tolerance_s=tolerance, position=position, base_frame=base_frame))
+                                                   tolerance_s=tolerance, position=position, base_frame=base_frame),
+         accept_known=accept_known)
 
 
 @app.command()
 def disparity(input: Path = InputArg, out: Path = OutOpt, calib: Optional[Path] = CalibOpt,
               config: Optional[Path] = ConfigOpt, set: Optional[list[str]] = SetOpt, force: bool = ForceOpt,
-              dry_run: bool = DryOpt, quiet: bool = QuietOpt,
+              dry_run: bool = DryOpt, quiet: bool = QuietOpt, accept_known: bool = AcceptOpt,
         left: Optional[str] = LeftOpt, right: Optional[str] = RightOpt, start: Optional[float] = StartOpt,
         end: Optional[float] = EndOpt, every: int = EveryOpt, min_travel_m: float = TravelOpt,
         tolerance: float = ToleranceOpt, position: str = PositionOpt, base_frame: Optional[str] = BaseFrameOpt):
     """Stereo matching only: OUT/disparity/NAME.npy (float32 pixels, NaN invalid)."""
     _run(str(config) if config else str(shipped("disparity")), input, out, calib, None, set, force, dry_run, False, quiet, bag_opts=_bag_options(calib, left, right, start, end, every, min_travel_m, quiet,
-                                                   tolerance_s=tolerance, position=position, base_frame=base_frame))
+                                                   tolerance_s=tolerance, position=position, base_frame=base_frame),
+         accept_known=accept_known)
 
 
 @app.command()
@@ -452,7 +474,7 @@ def stems(input: Path = typer.Argument(..., help="Folder of colour images (or it
                                               "stereo pair's left camera, else the one colour camera)."),
           start: Optional[float] = StartOpt, end: Optional[float] = EndOpt,
           every: int = typer.Option(1, "--every", help="Bags: keep every Nth image."),
-          force: bool = ForceOpt, quiet: bool = QuietOpt):
+          force: bool = ForceOpt, quiet: bool = QuietOpt, accept_known: bool = AcceptOpt):
     """Tomato main and lateral stems at night: duality-edge method, Mask R-CNN, cascade, hybrid."""
     from .stems.from_bags import run_stems_on_bags, stems_bags
     from .stems.stage import parse_dem_params, parse_methods, prepare_stems, run_prepared
@@ -466,11 +488,12 @@ def stems(input: Path = typer.Argument(..., help="Folder of colour images (or it
                               score_threshold=min_score, dem_params=parse_dem_params(dem_param or []), force=force,
                               progress=not quiet, command=sys.argv)
         if bags is None:
-            raise typer.Exit(_stems_summary(run_prepared(setup, input, out), out))
+            raise typer.Exit(_stems_summary(run_prepared(setup, input, out), out, accept_known))
         codes = []
         opts = _bag_options(None, None, None, start, end, every, 0.0, quiet)
         batch = run_stems_on_bags(bags, bags == [input], out, opts, topic, setup, log,
-                                  done=lambda r: codes.append(_stems_summary(r.result, r.out)) if r.result else None)
+                                  done=lambda r: codes.append(_stems_summary(r.result, r.out, accept_known))
+                                  if r.result else None)
     except PhenoError as exc:
         _fatal(exc)
     worst = max(codes, default=0)
@@ -479,15 +502,21 @@ def stems(input: Path = typer.Argument(..., help="Folder of colour images (or it
         if batch.failures_csv is not None:
             n = sum(r.problem is not None or r.warning is not None for r in batch.runs)
             typer.echo(f"  {n} bag(s) with problems, recorded in {batch.failures_csv}", err=True)
-            worst = max(worst, EXIT_FAILED_FRAMES if batch.processed else EXIT_BAD_INPUT)
+            if not batch.processed or not accept_known or batch.new_problems:
+                worst = max(worst, EXIT_FAILED_FRAMES if batch.processed else EXIT_BAD_INPUT)
     raise typer.Exit(worst)
 
 
-def _stems_summary(res, out: Path) -> int:
-    """Print one stems run's summary; return its exit code (1 when an image failed)."""
+def _stems_summary(res, out: Path, accept_known: bool = False) -> int:
+    """Print one stems run's summary; return its exit code (1 when an image failed; with
+    ``accept_known`` only when one failed that the failures.csv it replaced did not list)."""
     typer.echo(f"stems: {res.images} image(s), {res.reused} reused, {len(res.failures)} problem(s) → {out}")
     for m, t in res.totals.items():
         typer.echo(f"  {m:<9} pixel precision {t['precision']:.3f}  recall {t['recall']:.3f}  F1 {t['f1']:.3f}")
+    if res.failures and accept_known and not res.new_failures:
+        from .known_failures import accepted_line
+        typer.echo(f"  {accepted_line(len(res.failures), out / 'failures.csv')}", err=True)
+        return 0
     if res.failures:
         typer.echo(f"  see {out / 'failures.csv'}", err=True)
         return EXIT_FAILED_FRAMES

@@ -27,6 +27,7 @@ from .detections import (IMAGE_SIZES, Detection, boxes_found_on, read_detections
 from .errors import EXIT_FAILED_FRAMES, FrameError, PhenoError
 from .imagefiles import bit_depth, read_raw, stored_size, to_bgr8
 from .inputs import Discovery, Frame, discover, read_frame_positions, read_plots
+from .known_failures import mark_first_seen, read_previous, utc_now
 from .pipeline import Pipeline
 from .reports import (RUN_STATE, atomic_write_csv, atomic_write_json, check_out_is_a_runs, provenance, read_stalks_csv,
                       sha256_file, sha256_listing, typed_stalks)
@@ -55,6 +56,7 @@ class RunOptions:
     # failures.csv (stage "extract") and run.json's warnings, and the exit code says so
     source_problems: list[tuple[str, str]] = field(default_factory=list)
     detections_label: str | None = None   # a COCO detections file's stalk category (name or shell pattern)
+    accept_known: bool = False    # exit 0 when every failure is one an earlier run recorded (--accept-known)
 
 
 @dataclass
@@ -66,11 +68,21 @@ class RunResult:
     outputs: list[Path] = field(default_factory=list)
     skipped_inputs: int = 0
     source_problems: int = 0       # damage in what the frames came from (a bag cut short)
+    new_problems: int | None = None   # failures.csv rows no earlier run recorded (None: not written yet)
+    accept_known: bool = False
+
+    @property
+    def problems(self) -> int:
+        """Rows of failures.csv: failed frames, skipped inputs and damage in the source."""
+        return len(self.failures) + self.skipped_inputs + self.source_problems
 
     @property
     def exit_code(self) -> int:
-        """1 when a frame failed or an input was skipped (a cron job must notice), else 0."""
-        return 1 if self.failures or self.skipped_inputs or self.source_problems else 0
+        """1 when a frame failed or an input was skipped (a cron job must notice), else 0; with
+        ``accept_known``, 1 only when one of those is new (not in the failures.csv it replaced)."""
+        if not self.problems:
+            return 0
+        return 0 if self.accept_known and self.new_problems == 0 else 1
 
 
 def image_size(calib: StereoCalibration, frames: list[Frame]) -> tuple[int, int]:
@@ -671,6 +683,8 @@ class Run:
 
     def execute(self) -> RunResult:
         self.out.mkdir(parents=True, exist_ok=True)
+        started = utc_now()
+        previous = read_previous(self.out / "failures.csv")    # read before anything replaces it
         self.state = self._load_state()
         if not self._state_path().is_file():
             # the folder is marked as a run's before its first output, so a run killed at once is
@@ -709,6 +723,8 @@ class Run:
             {"frame": s.name, "stage": "input", "file": str(s.path), "problem": s.reason} for s in self.disc.skipped
         ] + [{"frame": "", "stage": "extract", "file": f, "problem": p} for f, p in self.opts.source_problems],
             columns=FAILURE_COLUMNS)
+        fail, new = mark_first_seen(fail, previous, started)
+        self.result.new_problems, self.result.accept_known = int(new.sum()), self.opts.accept_known
         atomic_write_csv(fail, self.out / "failures.csv")
         if len(fail):
             self.result.outputs.append(self.out / "failures.csv")
@@ -742,6 +758,7 @@ class Run:
         prov["result"] = {"frames": self.result.frames, "processed": self.result.done,
                           "already_done": self.result.skipped_done, "failed": len(self.result.failures),
                           "skipped_inputs": len(self.disc.skipped), "source_problems": len(self.opts.source_problems),
+                          "new_problems": self.result.new_problems, "accept_known": self.opts.accept_known,
                           "warnings": self.warnings}
         self.result.skipped_inputs = len(self.disc.skipped)
         self.result.source_problems = len(self.opts.source_problems)
@@ -766,7 +783,7 @@ class Run:
         cal = ("no calibration (images as they are)" if self.calib.form == FORM_NONE else
                f"calibration {self.calib.form} ({', '.join(map(str, self.calib.files))})")
         lines = [f"input {self.disc.root}: {len(self.disc.frames)} frame(s), {cal}"]
-        failing = 0
+        failing: list[str] = []
         self.state = self._load_state()
         per_frame = [n for n, _ in self.pipeline.stages if n in PER_FRAME]
         for f in self.disc.frames:
@@ -777,7 +794,8 @@ class Run:
             unlisted = self.det_sizes is not None and f.name not in self.det_sizes
             if unlisted:
                 dets = "not in the detections file's images: will fail"
-            failing += not done and (no_disparity or unlisted)
+            if not done and (no_disparity or unlisted):
+                failing.append(f.name)
             # after a settings change: which stages' outputs stay (a new width height keeps the masks)
             # (the disparity's and a detections file's own source are said beside)
             kept = [n for n in per_frame if n in finished and n != "disparity"
@@ -790,7 +808,23 @@ class Run:
             lines.append(f"  skip  {s.path}: {s.reason}")
         # as the run's exit code would be: a cron job's dry run tells failing frames from a clean night
         foreseen = failing or self.disc.skipped or self.opts.source_problems
+        if foreseen and self.opts.accept_known and not self._foreseen_new(failing):
+            lines.append(f"  every failure foreseen is in {self.out / 'failures.csv'} already: accepted (--accept-known)")
+            foreseen = False
         return DryRun(lines, EXIT_FAILED_FRAMES if foreseen else 0)
+
+    def _foreseen_new(self, failing: list[str]) -> bool:
+        """Whether a dry run foresees a failure that OUT/failures.csv does not hold yet: a skipped
+        input or the source's damage as the run would record it, or a failing frame (its problem
+        is known only once the run has it: any earlier row for that frame counts)."""
+        previous = read_previous(self.out / "failures.csv")
+        rows = pd.DataFrame([{"frame": s.name, "stage": "input", "file": str(s.path), "problem": s.reason}
+                             for s in self.disc.skipped] +
+                            [{"frame": "", "stage": "extract", "file": f, "problem": p}
+                             for f, p in self.opts.source_problems], columns=FAILURE_COLUMNS)
+        _, new = mark_first_seen(rows, previous, "")
+        earlier = set(previous["frame"]) if previous is not None and "frame" in previous.columns else set()
+        return bool(new.any()) or any(name not in earlier for name in failing)
 
 
 @dataclass

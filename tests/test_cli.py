@@ -940,7 +940,7 @@ def test_a_folder_of_row_folders_runs_each_into_its_own_out_and_records_the_bad_
         assert len(stalks) == 3 and stalks["width_mm"].to_numpy() == pytest.approx(20.0, abs=1.0)
         assert json.loads((out / row / "run.json").read_text())["inputs"]["folder"].endswith(row)
     fail = pd.read_csv(out / "failures.csv")
-    assert list(fail.columns) == ["source", "stage", "problem"] and len(fail) == 1
+    assert list(fail.columns) == ["source", "stage", "problem", "first_seen_utc"] and len(fail) == 1
     assert fail.loc[0, "source"].endswith("row_c") and "no stereo pairs found" in fail.loc[0, "problem"]
     # the night after: nothing new is redone, and a row that now has its frames is run
     shutil.rmtree(drive / "row_c")

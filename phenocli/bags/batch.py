@@ -15,7 +15,8 @@ from typing import TYPE_CHECKING
 
 
 from ..atomic import check_out_folder
-from ..batch import begin_batch, check_batch_out, lacks_traits_beside_others, problem_text, refuse_batch_out
+from ..batch import (abs_source, begin_batch, check_batch_out, lacks_traits_beside_others, listed_sources, problem_text,
+                     refuse_batch_out)
 from ..errors import EXIT_BAD_INPUT, EXIT_FAILED_FRAMES, PhenoError
 from ..reports import check_out_is_a_runs
 from .extract import ExtractOptions, ExtractResult, extract
@@ -143,7 +144,7 @@ def prepare_bags(bags: list[Path], out: Path, opts: ExtractOptions, single: bool
 
 
 def dry_run_lines(bags: list[Path], out: Path, opts: ExtractOptions, single: bool,
-                  needs_calibration: bool = True, counts: bool = False) -> DryRun:
+                  needs_calibration: bool = True, counts: bool = False, accept_known: bool = False) -> DryRun:
     """What a run would extract from each bag, without extracting anything, and the exit code the
     run would have as far as opening the bags tells: 2 when no bag could be run, 1 when some could
     not or one is damaged (its frames up to the damage would be run), else 0. The checks are those
@@ -151,14 +152,20 @@ def dry_run_lines(bags: list[Path], out: Path, opts: ExtractOptions, single: boo
     the topics, ``--start`` against the bag's span, and (for a pipeline that reads depth and no
     ``--calib``) a CameraInfo topic for each camera; for a pipeline that ``counts``, a folder of
     bags where some have a position topic and some not (those would give no traits, and be
-    recorded). PhenoError for bad options."""
+    recorded). With ``accept_known`` a skipped or damaged bag that OUT's failures.csv names already
+    (:func:`listed_sources`) does not raise the code. PhenoError for bad options."""
     from ..runner import DryRun
     from .extract import check_start
     from .reader import Bag
     from .topics import camera_info_for, choose_stereo
     if errs := opts.check():
         raise PhenoError(None, "; ".join(errs))
-    lines, skipped, damaged, placed = [], 0, 0, []
+    lines, skipped, damaged, placed, opened = [], 0, 0, [], []
+    known = listed_sources(out, single) if accept_known else None
+    new = known is None     # a problem foreseen that OUT's failures.csv does not name yet
+
+    def unlisted(bag: Path) -> bool:
+        return known is None or (str(bag) not in known and abs_source(bag) not in known)
     for bag, name in zip(bags, run_names(bags)):
         run_out = out if single else out / name
         try:
@@ -173,16 +180,22 @@ def dry_run_lines(bags: list[Path], out: Path, opts: ExtractOptions, single: boo
                 line = (f"bag {bag}: {b.info.kind} {b.info.storage}; stereo {left} + {right} "
                         f"({'?' if n is None else n} left images) -> would extract into {run_out / 'frames'}")
                 placed.append(has_position_topic(b.info, opts))
+                opened.append(bag)
                 if counts and not placed[-1]:
                     line += " (no position topic: no traits)"
                 damage = b.damage or next((x for x in b.info.notes if x.startswith("damaged")), None)
                 if damage:
                     damaged += 1
+                    new = new or unlisted(bag)
                     line += f" (up to the damage: {damage})"
                 lines.append(line)
         except PhenoError as exc:
             lines.append(f"bag {bag}: skipped: {exc}")
             skipped += 1
+            new = new or unlisted(bag)
     mixed = counts and not single and lacks_traits_beside_others(placed)
-    code = EXIT_BAD_INPUT if skipped == len(bags) else EXIT_FAILED_FRAMES if skipped or damaged or mixed else 0
+    if mixed:
+        new = new or any(unlisted(b) for b, has in zip(opened, placed) if not has)
+    code = (EXIT_BAD_INPUT if skipped == len(bags) else
+            EXIT_FAILED_FRAMES if (skipped or damaged or mixed) and new else 0)
     return DryRun(lines, code)

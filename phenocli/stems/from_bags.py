@@ -52,6 +52,7 @@ class BagsStemsResult:
     runs: list[BagStems] = field(default_factory=list)
     single: bool = True
     failures_csv: Path | None = None    # OUT/failures.csv of a folder of bags
+    new_problems: int = 0               # its rows the last batch's failures.csv did not hold
 
     @property
     def processed(self) -> int:
@@ -101,5 +102,6 @@ def run_stems_on_bags(bags: list[Path], single: bool, out: Path, opts: ExtractOp
             log(f"phenocli: {exc} (skipped)")
         done(run)
     if not single:
-        res.failures_csv = write_batch_failures(Path(out), batch_rows)
+        res.failures_csv, new = write_batch_failures(Path(out), batch_rows)
+        res.new_problems = sum(new)
     return res

@@ -10,7 +10,7 @@ images are extracted first by :mod:`.from_bags`) and writes, atomically:
 * with ``truth``: ``OUT/metrics.csv``: pixel TP, FP, FN, precision, recall, F1 per image and
   method, and pooled over all images (frame ``ALL``);
 * with ``overlays``: ``OUT/overlays/NAME.png``, stems painted red;
-* ``OUT/failures.csv`` (frame, problem) for images that could not be read or scored, after what was
+* ``OUT/failures.csv`` (frame, problem, first_seen_utc) for images that could not be read or scored, after what was
   lost before the run (a bag's grey or undecodable images, and its damage with an empty frame);
   ``OUT/run.json``.
 
@@ -36,6 +36,7 @@ from ..atomic import Throttled, atomic_write_bytes, check_out_folder, refuse_uno
 from ..errors import PhenoError
 from ..imagefiles import read_image, read_raw
 from ..inputs import IMAGE_EXTS
+from ..known_failures import mark_first_seen, read_previous, utc_now
 from ..metrics import pixel_counts, precision_recall_f1
 from ..reports import atomic_write_csv, atomic_write_json, sha256_listing
 from ..runner import STATE_SAVE_S
@@ -50,6 +51,7 @@ class StemsResult:
     images: int = 0
     reused: int = 0
     failures: list[tuple[str, str]] = field(default_factory=list)
+    new_failures: int = 0      # of those, the ones the failures.csv this run replaced did not hold
     totals: dict[str, dict] = field(default_factory=dict)   # method -> pooled pixel metrics (with truth)
     outputs: list[Path] = field(default_factory=list)
 
@@ -392,6 +394,7 @@ def run_prepared(setup: StemsSetup, input: Path, out: Path, source: dict | None 
         if written == f or written in f.parents:
             raise PhenoError(out, f"--out's masks/ would overlap {what} ({folder}): give another --out")
     _check_ours(out)
+    started, previous = utc_now(), read_previous(out / "failures.csv")   # for first_seen_utc
     if truth is not None and any(p.stem == "ALL" for p in images):
         raise PhenoError(next(p for p in images if p.stem == "ALL"), "an image named ALL would be taken for "
                          "metrics.csv's row pooled over all images: rename it")
@@ -501,7 +504,9 @@ def run_prepared(setup: StemsSetup, input: Path, out: Path, source: dict | None 
         atomic_write_csv(pd.DataFrame(metric_rows), out / "metrics.csv")
         res.outputs.append(out / "metrics.csv")
     if res.failures:
-        atomic_write_csv(pd.DataFrame(res.failures, columns=["frame", "problem"]), out / "failures.csv")
+        table, new = mark_first_seen(pd.DataFrame(res.failures, columns=["frame", "problem"]), previous, started)
+        res.new_failures = int(new.sum())
+        atomic_write_csv(table, out / "failures.csv")
     elif (out / "failures.csv").exists():
         (out / "failures.csv").unlink()
     atomic_write_json({"phenocli_version": __version__, "command": command, "input": str(Path(input).resolve()),
