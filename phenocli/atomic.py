@@ -6,6 +6,7 @@ A run killed half-way never leaves a half-written file, and a reader never sees 
 from __future__ import annotations
 
 import os
+import re
 import tempfile
 import time
 from pathlib import Path
@@ -29,6 +30,16 @@ def atomic_write(path: str | Path, write: Callable[[BinaryIO], object]) -> None:
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
         raise
+
+
+TEMP_NAME = re.compile(r"\.([^/\\\s'\"]+)\.[A-Za-z0-9_]{8}\.tmp\b")   # atomic_write's mkstemp names
+
+
+def without_temp_names(text: str) -> str:
+    """``text`` with atomic_write's temporary file names (``.NAME.XXXXXXXX.tmp``) given as the file
+    they stand for (``NAME``): an error while writing names a random file, which would make the
+    same failure read as a new one every night (phenocli.known_failures)."""
+    return TEMP_NAME.sub(r"\1", text)
 
 
 def atomic_write_bytes(path: str | Path, data: bytes) -> None:

@@ -24,7 +24,7 @@ from . import __version__
 from .atomic import atomic_write_bytes, check_out_folder
 from .errors import EXIT_BAD_INPUT, EXIT_FAILED_FRAMES, PhenoError
 from .inputs import holds_frames
-from .known_failures import FIRST_SEEN, accepted_line, mark_first_seen, read_previous, utc_now
+from .known_failures import FIRST_SEEN, accepted_line, listed, mark_first_seen, read_previous, utc_now
 from .reports import atomic_write_csv, atomic_write_json, provenance
 from .traits import BATCH_TRAIT_COLUMNS, combine_traits, read_traits
 
@@ -114,17 +114,47 @@ def begin_batch(out: Path, kind: str) -> None:
         (Path(out) / name).unlink(missing_ok=True)
 
 
-def listed_sources(out: Path, single: bool = False) -> set[str]:
-    """What a dry run with --accept-known takes as known: the sources (files) named in OUT's
-    failures.csv, a batch's (or the last batch's, kept while a batch runs: BATCH_LAST_FAILURES)
-    or, ``single``, one run's. A foreseen problem of a source listed there is taken as seen before:
-    its exact text is known only once the run has it."""
+def last_failures(out: Path, single: bool = False) -> pd.DataFrame | None:
+    """What a dry run with --accept-known compares its foreseen problems with: OUT's failures.csv
+    as text, a batch's (or the last batch's, kept while a batch runs: BATCH_LAST_FAILURES) or,
+    ``single``, one run's; None when there is none."""
     out = Path(out)
     table = read_previous(out / "failures.csv")
     if table is None and not single:
         table = read_previous(out / BATCH_LAST_FAILURES)
-    column = "file" if single else "source"
-    return set(table[column]) if table is not None and column in table.columns else set()
+    return table
+
+
+class Foreseen:
+    """The problems a batch's dry run foresees for its failures.csv, and whether the batch would
+    exit 1 for them: always, or with ``accept_known`` only when one is not in OUT's failures.csv
+    yet (:func:`last_failures`; the same source, stage and problem, or its start where only that
+    can be foreseen)."""
+
+    def __init__(self, out: Path, stage: str, accept_known: bool, single: bool = False):
+        self.stage, self.accept_known, self.single = stage, accept_known, single
+        self.table = last_failures(out, single) if accept_known else None
+        self.problems: list[tuple[str, str, str, bool]] = []
+
+    def add(self, source: Path, problem: str, stage: str | None = None, exact: bool = True) -> None:
+        self.problems.append((abs_source(source), stage or self.stage, problem, exact))
+
+    def any_new(self) -> bool:
+        where = "file" if self.single else "source"
+        return not self.accept_known or not all(
+            listed(self.table, problem, exact, stage=stage, **{where: source})
+            for source, stage, problem, exact in self.problems)
+
+
+def row_positions(row: Path) -> str:
+    """Where a drive's row gets its positions along the row, as its no-traits problem says."""
+    return f"{(Path(row) / 'frames.csv').absolute()} is missing or gives none"
+
+
+def no_traits_problem(positions: str, run_out: Path) -> str:
+    """The batch's failures.csv problem for a counting run that gave no traits beside runs that did."""
+    return (f"no traits: no positions along the row ({positions}), or no stalk with a depth "
+            f"(see {abs_source(Path(run_out) / 'frames.csv')})")
 
 
 def write_batch_failures(out: Path, rows: list[tuple[str, str, str]]) -> tuple[Path | None, list[bool]]:
@@ -136,7 +166,8 @@ def write_batch_failures(out: Path, rows: list[tuple[str, str, str]]) -> tuple[P
         path.unlink(missing_ok=True)
         last.unlink(missing_ok=True)
         return None, []
-    table, new = mark_first_seen(pd.DataFrame(rows, columns=BATCH_FAILURES), read_previous(last), utc_now())
+    table, new = mark_first_seen(pd.DataFrame(rows, columns=BATCH_FAILURES), read_previous(last), utc_now(),
+                                 same=_same_problem)
     atomic_write_csv(table, path)
     last.unlink(missing_ok=True)
     return path, list(new)
@@ -210,6 +241,17 @@ def _run_provenance(run_out: Path) -> dict:
     }
 
 
+LOST = "frame(s) or file(s) failed or were skipped: see "   # a batch's row for a run that lost frames: "N " + LOST + path
+
+
+def _same_problem(key: tuple[str, ...]) -> tuple[str, ...]:
+    """A batch failures.csv row (source, stage, problem) as first_seen_utc matches it: a run that
+    lost frames is one problem however many it lost (one of two broken frames mended keeps its time)."""
+    source, stage, problem = key
+    head, sep, tail = problem.partition(" " + LOST)
+    return (source, stage, LOST + tail) if sep and (head.isdigit() or head == "some") else key
+
+
 def lost_frames(run_out: Path) -> str | None:
     """The batch's failures.csv problem for one run that recorded failed or skipped frames; None when
     its failures.csv holds only its source's own damage (a bag's, a line of the batch's already)."""
@@ -218,7 +260,7 @@ def lost_frames(run_out: Path) -> str | None:
         n = int((fails["stage"] != "extract").sum()) if "stage" in fails.columns else len(fails)
     except (OSError, ValueError):
         n = "some"
-    return f"{n} frame(s) or file(s) failed or were skipped: see {abs_source(Path(run_out) / 'failures.csv')}" if n else None
+    return f"{n} {LOST}{abs_source(Path(run_out) / 'failures.csv')}" if n else None
 
 
 @dataclass
@@ -276,14 +318,11 @@ def run_batch(items: list[BatchItem], out: Path, stage: str, noun: str,
               "input": abs_source(source) if source is not None else None}
     traits, without = write_batch_reports(out, items, config, err)
     if counts and without:
-        def why(it: BatchItem) -> str:
-            return (f"no traits: no positions along the row ({it.positions}), or no stalk with a depth "
-                    f"(see {abs_source(Path(it.out) / 'frames.csv')})")
         if traits is not None:      # others gave traits: lacks_traits_beside_others, as the dry runs foresee it
-            failed += [(abs_source(it.source), stage, why(it)) for it in without]
+            failed += [(abs_source(it.source), stage, no_traits_problem(it.positions, it.out)) for it in without]
         else:
             err(f"phenocli: note: no run gave traits, so there is no {Path(out) / BATCH_TRAITS}: "
-                f"{without[0].source}: {why(without[0])}")
+                f"{without[0].source}: {no_traits_problem(without[0].positions, without[0].out)}")
     path, new = write_batch_failures(out, failed)
     ran = sum(it.ran for it in items)
     echo(f"{ran} of {len(items)} {noun}(s) processed → {out}")

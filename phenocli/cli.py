@@ -118,7 +118,8 @@ def _run(pipeline_ref: str, input: Path, out: Path, calib, detections, sets, for
             if dry_run:
                 check_out(out, single, probe=False)
                 plan = dry_run_lines(bags, out, bag_opts, single, needs_calibration=pipeline.reads_depth,
-                                     counts=pipeline.params("count") is not None, accept_known=accept_known)
+                                     counts=pipeline.params("count") is not None, accept_known=accept_known,
+                                     pipeline=pipeline.name)
                 typer.echo("\n".join(plan.lines))
                 if plan.exit_code:
                     raise typer.Exit(plan.exit_code)
@@ -155,8 +156,8 @@ def _row_items(pipeline, drive: Path, rows: list[Path], out: Path, calib, detect
     ``calibration/`` where it has none of its own and no --calib is given; None for a dry run,
     after listing what it would run (exiting as the batch would: 1 when a row would fail or lose
     frames, 2 when none could be run). PhenoError for an OUT that is the drive or holds frames."""
-    from .batch import (BatchItem, abs_source, begin_batch, check_batch_out, check_drive_out,
-                        lacks_traits_beside_others, listed_sources, row_calibrations)
+    from .batch import (BatchItem, Foreseen, begin_batch, check_batch_out, check_drive_out, lacks_traits_beside_others,
+                        no_traits_problem, problem_text, row_calibrations, row_positions)
     check_drive_out(drive, out, left_only=not pipeline.reads_depth)
     shared = drive / "calibration"
     calib_of = row_calibrations(drive, rows, calib)
@@ -168,8 +169,8 @@ def _row_items(pipeline, drive: Path, rows: list[Path], out: Path, calib, detect
         if others:
             typer.echo(f"passed over (no frames): {', '.join(others)}")
         worst = ran = 0
-        known = listed_sources(out) if accept_known else set()
-        new = False     # a row that would be skipped or give no traits, and is not in OUT/failures.csv yet
+        foreseen = Foreseen(out, pipeline.name, accept_known)
+        runnable = []       # rows that would run: only those can lack traits (a skipped row is recorded as such)
         for row in rows:
             typer.echo(f"folder {row} -> {out / row.name}" + (f" (calibration {shared})" if calib_of[row] == shared
                                                               and calib is None else ""))
@@ -177,19 +178,24 @@ def _row_items(pipeline, drive: Path, rows: list[Path], out: Path, calib, detect
                 worst = max(worst, _run_folder(pipeline, row, out / row.name, calib_of[row], detections, force, True,
                                                overlays, quiet, exit=False, label=label, accept_known=accept_known))
                 ran += 1
+                runnable.append(row)
             except PhenoError as exc:
                 typer.echo(f"phenocli: {exc} (would be skipped)", err=True)
-                new = new or abs_source(row) not in known
-        placed = [(row / "frames.csv").is_file() for row in rows]
+                foreseen.add(row, problem_text(exc))
+        placed = [(row / "frames.csv").is_file() for row in runnable]
         if pipeline.params("count") is not None and lacks_traits_beside_others(placed):
-            for row, has in zip(rows, placed):
+            for row, has in zip(runnable, placed):
                 if not has:
                     typer.echo(f"phenocli: {row}: no frames.csv, so no traits where the other rows have them "
                                "(would be recorded in OUT/failures.csv)", err=True)
-                    new = new or abs_source(row) not in known
-            worst = max(worst, EXIT_FAILED_FRAMES if new or not accept_known else 0)
-        if ran < len(rows):
-            worst = max(worst, EXIT_FAILED_FRAMES if new or not accept_known else 0) if ran else EXIT_BAD_INPUT
+                    foreseen.add(row, no_traits_problem(row_positions(row), out / row.name))
+        if foreseen.problems and ran:
+            if foreseen.any_new():
+                worst = max(worst, EXIT_FAILED_FRAMES)
+            elif not worst:
+                typer.echo(f"every problem foreseen is in {out / 'failures.csv'} already: accepted (--accept-known)")
+        if not ran:
+            worst = EXIT_BAD_INPUT
         if worst:
             raise typer.Exit(worst)
         return None
@@ -198,8 +204,7 @@ def _row_items(pipeline, drive: Path, rows: list[Path], out: Path, calib, detect
     def run_row(row):
         return lambda: _run_folder(pipeline, row, out / row.name, calib_of[row], detections, force, False, overlays,
                                    quiet, exit=False, label=label, accept_known=accept_known)
-    return [BatchItem(row, out / row.name, run_row(row),
-                      positions=f"{(row / 'frames.csv').absolute()} is missing or gives none") for row in rows]
+    return [BatchItem(row, out / row.name, run_row(row), positions=row_positions(row)) for row in rows]
 
 
 def _run_folder(pipeline, input: Path, out: Path, calib, detections, force, dry_run, overlays, quiet,

@@ -20,14 +20,14 @@ import pandas as pd
 from tqdm import tqdm
 
 from . import disparity_io
-from .atomic import Throttled, atomic_write_bytes, check_out_folder
+from .atomic import Throttled, atomic_write_bytes, check_out_folder, without_temp_names
 from .calibration import FORM_NONE, StereoCalibration, load_calibration, no_calibration, unused_calibrations
 from .detections import (IMAGE_SIZES, Detection, boxes_found_on, read_detections, read_frame_detections, write_coco,
                          write_frame_detections)
 from .errors import EXIT_FAILED_FRAMES, FrameError, PhenoError
 from .imagefiles import bit_depth, read_raw, stored_size, to_bgr8
 from .inputs import Discovery, Frame, discover, read_frame_positions, read_plots
-from .known_failures import mark_first_seen, read_previous, utc_now
+from .known_failures import listed, mark_first_seen, read_previous, utc_now
 from .pipeline import Pipeline
 from .reports import (RUN_STATE, atomic_write_csv, atomic_write_json, check_out_is_a_runs, provenance, read_stalks_csv,
                       sha256_file, sha256_listing, typed_stalks)
@@ -83,6 +83,11 @@ class RunResult:
         if not self.problems:
             return 0
         return 0 if self.accept_known and self.new_problems == 0 else 1
+
+
+def _abs(path) -> str:
+    """A path as failures.csv gives it: absolute ('' for none)."""
+    return str(Path(path).absolute()) if path else ""
 
 
 def image_size(calib: StereoCalibration, frames: list[Frame]) -> tuple[int, int]:
@@ -597,11 +602,12 @@ class Run:
             self._fail(frame, stage, exc.path, exc.problem)
         except Exception as exc:  # one bad frame must not end a batch of thousands
             last = traceback.extract_tb(exc.__traceback__)[-1]
-            text = " ".join(str(exc).split())        # one line: OpenCV's messages span several
+            text = without_temp_names(" ".join(str(exc).split()))    # one line: OpenCV's messages span several
             self._fail(frame, stage, frame.left, f"{type(exc).__name__}: {text} (at {Path(last.filename).name}:{last.lineno})")
 
     def _fail(self, frame: Frame, stage: str, path, problem: str) -> None:
-        self.result.failures.append({"frame": frame.name, "stage": stage, "file": str(path or ""), "problem": problem})
+        # the file absolute, as a batch's records give it: the same failure reads the same from any working folder
+        self.result.failures.append({"frame": frame.name, "stage": stage, "file": _abs(path), "problem": problem})
         # the failing stage and those after it must run again; earlier outputs stay good
         for s in PER_FRAME[PER_FRAME.index(stage):]:
             self.state.get(s, {}).pop(frame.name, None)
@@ -720,8 +726,8 @@ class Run:
         if self.pipeline.params("detect") is None and self.pipeline.params("segment") is None:
             (self.out / "detections.json").unlink(missing_ok=True)
         fail = pd.DataFrame(self.result.failures + [
-            {"frame": s.name, "stage": "input", "file": str(s.path), "problem": s.reason} for s in self.disc.skipped
-        ] + [{"frame": "", "stage": "extract", "file": f, "problem": p} for f, p in self.opts.source_problems],
+            {"frame": s.name, "stage": "input", "file": _abs(s.path), "problem": s.reason} for s in self.disc.skipped
+        ] + [{"frame": "", "stage": "extract", "file": _abs(f), "problem": p} for f, p in self.opts.source_problems],
             columns=FAILURE_COLUMNS)
         fail, new = mark_first_seen(fail, previous, started)
         self.result.new_problems, self.result.accept_known = int(new.sum()), self.opts.accept_known
@@ -783,7 +789,7 @@ class Run:
         cal = ("no calibration (images as they are)" if self.calib.form == FORM_NONE else
                f"calibration {self.calib.form} ({', '.join(map(str, self.calib.files))})")
         lines = [f"input {self.disc.root}: {len(self.disc.frames)} frame(s), {cal}"]
-        failing: list[str] = []
+        failing: list[tuple[str, str, str]] = []    # (frame, file, how the problem will begin)
         self.state = self._load_state()
         per_frame = [n for n, _ in self.pipeline.stages if n in PER_FRAME]
         for f in self.disc.frames:
@@ -794,8 +800,10 @@ class Run:
             unlisted = self.det_sizes is not None and f.name not in self.det_sizes
             if unlisted:
                 dets = "not in the detections file's images: will fail"
-            if not done and (no_disparity or unlisted):
-                failing.append(f.name)
+            if not done and no_disparity:
+                failing.append((f.name, _abs(f.left), "no disparity:"))      # as _disparity's FrameError begins
+            elif not done and unlisted:
+                failing.append((f.name, _abs(self.opts.detections), "does not list this frame in its images"))
             # after a settings change: which stages' outputs stay (a new width height keeps the masks)
             # (the disparity's and a detections file's own source are said beside)
             kept = [n for n in per_frame if n in finished and n != "disparity"
@@ -813,18 +821,18 @@ class Run:
             foreseen = False
         return DryRun(lines, EXIT_FAILED_FRAMES if foreseen else 0)
 
-    def _foreseen_new(self, failing: list[str]) -> bool:
+    def _foreseen_new(self, failing: list[tuple[str, str, str]]) -> bool:
         """Whether a dry run foresees a failure that OUT/failures.csv does not hold yet: a skipped
-        input or the source's damage as the run would record it, or a failing frame (its problem
-        is known only once the run has it: any earlier row for that frame counts)."""
+        input or the source's damage as the run would record it, or a failing frame (frame and file
+        as the run would record them, the problem as it would begin)."""
         previous = read_previous(self.out / "failures.csv")
-        rows = pd.DataFrame([{"frame": s.name, "stage": "input", "file": str(s.path), "problem": s.reason}
+        rows = pd.DataFrame([{"frame": s.name, "stage": "input", "file": _abs(s.path), "problem": s.reason}
                              for s in self.disc.skipped] +
-                            [{"frame": "", "stage": "extract", "file": f, "problem": p}
+                            [{"frame": "", "stage": "extract", "file": _abs(f), "problem": p}
                              for f, p in self.opts.source_problems], columns=FAILURE_COLUMNS)
         _, new = mark_first_seen(rows, previous, "")
-        earlier = set(previous["frame"]) if previous is not None and "frame" in previous.columns else set()
-        return bool(new.any()) or any(name not in earlier for name in failing)
+        return bool(new.any()) or not all(listed(previous, begins, exact=False, frame=name, file=file)
+                                          for name, file, begins in failing)
 
 
 @dataclass

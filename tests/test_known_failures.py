@@ -103,6 +103,7 @@ def test_a_mended_frame_is_dropped_and_breaking_again_is_new(tmp_path):
     (inp / "left" / "f1.png").write_bytes(good)
     r = invoke("width", inp, "-d", coco, "-o", out, "-q", "--accept-known")
     assert r.exit_code == 0 and pd.read_csv(out / "failures.csv").empty
+    assert sorted(pd.read_csv(out / "frames.csv")["frame"]) == ["f0", "f1", "f2"]     # retried, and measured
     break_frame(inp, "f1")                                  # no longer in failures.csv: new again
     assert invoke("width", inp, "-d", coco, "-o", out, "-q", "--accept-known").exit_code == 1
 
@@ -118,6 +119,44 @@ def test_a_dry_run_with_accept_known_exits_0_on_a_skipped_input_listed_before(tm
     assert r.exit_code == 0 and "accepted (--accept-known)" in r.output
     assert invoke("width", inp, "-d", coco, "-o", out, "--dry-run").exit_code == 1
     assert invoke("width", inp, "-d", coco, "-o", out, "-q", "--accept-known").exit_code == 0
+
+
+def test_a_relative_input_and_an_absolute_one_and_force_see_the_same_failure(tmp_path, monkeypatch):
+    inp, out = tmp_path / "in", tmp_path / "out"
+    coco = write_input_folder(inp)
+    break_frame(inp, "f1")
+    monkeypatch.chdir(tmp_path)
+    assert invoke("width", "in", "-d", "in/detections.json", "-o", "out", "-q").exit_code == 1
+    fail = pd.read_csv(out / "failures.csv", dtype=str)
+    assert fail["file"].tolist() == [str(inp / "left" / "f1.png")]          # absolute, whatever was typed
+    r = invoke("width", inp, "-d", coco, "-o", out, "-q", "--accept-known")
+    assert r.exit_code == 0, r.output
+    assert invoke("width", inp, "-d", coco, "-o", out, "-q", "--accept-known", "--force").exit_code == 0
+    assert pd.read_csv(out / "failures.csv", dtype=str)[FIRST_SEEN].tolist() == fail[FIRST_SEEN].tolist()
+
+
+def test_a_temporary_file_name_in_an_error_is_given_as_the_file_it_stands_for():
+    from phenocli.atomic import without_temp_names
+    assert (without_temp_names("[Errno 13] Permission denied: '/o/stalks/.f0.csv.hxl_ev9w.tmp'")
+            == "[Errno 13] Permission denied: '/o/stalks/f0.csv'")
+    assert without_temp_names("/o/.run.json.ab12cd34.tmp and .x.tmp") == "/o/run.json and .x.tmp"
+
+
+def test_a_dry_run_foresees_a_frame_without_disparity_as_known_only_when_listed_so(tmp_path):
+    inp, out = tmp_path / "in", tmp_path / "out"
+    coco = write_input_folder(inp)
+    (inp / "disparity" / "f1.npy").unlink()            # width alone (no disparity stage) cannot do f1
+    pipe = tmp_path / "width_only.yaml"
+    pipe.write_text("name: width_only\nstages:\n  - width: {}\n")
+    args = ("run", pipe, inp, "-d", coco, "-o", out)
+    assert invoke(*args, "--dry-run", "--accept-known").exit_code == 1
+    assert invoke(*args, "-q").exit_code == 1
+    assert pd.read_csv(out / "failures.csv")["problem"][0].startswith("no disparity:")
+    assert invoke(*args, "--dry-run", "--accept-known").exit_code == 0
+    fail = pd.read_csv(out / "failures.csv", dtype=str)
+    fail.loc[0, "problem"] = "something else"          # the same frame, listed for another problem
+    fail.to_csv(out / "failures.csv", index=False)
+    assert invoke(*args, "--dry-run", "--accept-known").exit_code == 1
 
 
 # ---------------------------------------------------------------------------------------- a drive
@@ -158,11 +197,65 @@ def test_a_batch_stopped_before_it_wrote_failures_keeps_the_last_ones_for_the_ne
     (drive / "row_c" / "left").mkdir(parents=True)
     assert invoke("width", drive, "-d", coco, "-o", out, "-q").exit_code == 1
     # as a batch killed after it began: begin_batch moved failures.csv aside and nothing replaced it
-    (out / "failures.csv").replace(out / BATCH_LAST_FAILURES)
+    last = pd.read_csv(out / "failures.csv", dtype=str)
+    last[FIRST_SEEN] = "2026-12-01T02:00:00Z"
+    last.to_csv(out / BATCH_LAST_FAILURES, index=False)
+    (out / "failures.csv").unlink()
     assert invoke("width", drive, "-d", coco, "-o", out, "--dry-run", "--accept-known").exit_code == 0
     r = invoke("width", drive, "-d", coco, "-o", out, "-q", "--accept-known")
     assert r.exit_code == 0, r.output
-    assert len(pd.read_csv(out / "failures.csv")) == 1
+    assert pd.read_csv(out / "failures.csv", dtype=str)[FIRST_SEEN].tolist() == ["2026-12-01T02:00:00Z"]
+    assert not (out / BATCH_LAST_FAILURES).exists()
+
+
+def test_a_new_row_beside_a_known_one_and_a_known_row_that_fails_otherwise_are_new(tmp_path):
+    drive, out = tmp_path / "drive", tmp_path / "out"
+    coco = write_input_folder(drive / "row_a")
+    write_input_folder(drive / "row_b")
+    (drive / "row_c" / "left").mkdir(parents=True)
+    args = ("width", drive, "-d", coco, "-o", out, "-q", "--accept-known")
+    assert invoke(*args).exit_code == 1
+    assert invoke(*args).exit_code == 0
+    (drive / "row_d" / "left").mkdir(parents=True)           # another row that cannot be run
+    assert invoke(*args).exit_code == 1
+    assert invoke(*args).exit_code == 0
+    break_frame(drive / "row_b", "f0")
+    assert invoke(*args).exit_code == 1                      # row_b loses a frame
+    assert invoke(*args).exit_code == 0
+    for name in ("f0", "f1", "f2"):                          # then cannot be run at all
+        (drive / "row_b" / "left" / f"{name}.png").unlink()
+    assert invoke("width", drive, "-d", coco, "-o", out, "--dry-run", "--accept-known").exit_code == 1
+    assert invoke(*args).exit_code == 1
+
+
+def test_a_row_that_loses_fewer_frames_keeps_its_batch_row_and_time(tmp_path):
+    drive, out = tmp_path / "drive", tmp_path / "out"
+    coco = write_input_folder(drive / "row_a")
+    good = (drive / "row_a" / "left" / "f2.png").read_bytes()
+    break_frame(drive / "row_a", "f0")
+    break_frame(drive / "row_a", "f2")
+    args = ("width", drive, "-d", coco, "-o", out, "-q", "--accept-known")
+    assert invoke(*args).exit_code == 1
+    fail = pd.read_csv(out / "failures.csv", dtype=str)
+    assert fail["problem"][0].startswith("2 frame(s)")
+    fail[FIRST_SEEN] = "2026-12-01T02:00:00Z"
+    fail.to_csv(out / "failures.csv", index=False)
+    (drive / "row_a" / "left" / "f2.png").write_bytes(good)  # one of the two mended
+    r = invoke(*args)
+    assert r.exit_code == 0, r.output
+    fail = pd.read_csv(out / "failures.csv", dtype=str)
+    assert fail["problem"][0].startswith("1 frame(s)") and fail[FIRST_SEEN][0] == "2026-12-01T02:00:00Z"
+
+
+def test_a_batch_where_nothing_could_run_exits_2_even_when_known(tmp_path):
+    drive, out = tmp_path / "drive", tmp_path / "out"
+    write_input_folder(drive / "row_a")
+    for name in ("f0", "f1", "f2"):
+        (drive / "row_a" / "left" / f"{name}.png").unlink()
+    (drive / "row_c" / "left").mkdir(parents=True)
+    coco = drive / "row_a" / "detections.json"
+    assert invoke("width", drive, "-d", coco, "-o", out, "-q", "--accept-known").exit_code == 2
+    assert invoke("width", drive, "-d", coco, "-o", out, "-q", "--accept-known").exit_code == 2
 
 
 def test_a_batch_failures_csv_of_an_earlier_version_is_still_the_batchs(tmp_path):
@@ -174,6 +267,17 @@ def test_a_batch_failures_csv_of_an_earlier_version_is_still_the_batchs(tmp_path
     old.to_csv(out / "failures.csv", index=False)           # as the version before wrote it
     r = invoke("width", drive, "-d", coco, "-o", out, "-q", "--accept-known")
     assert r.exit_code == 0, r.output
+    assert list(pd.read_csv(out / "failures.csv").columns) == ["source", "stage", "problem", FIRST_SEEN]
+
+
+def test_a_runs_failures_csv_of_an_earlier_version_is_matched_and_given_the_column(tmp_path):
+    inp, out = tmp_path / "in", tmp_path / "out"
+    coco = write_input_folder(inp)
+    break_frame(inp, "f1")
+    assert invoke("width", inp, "-d", coco, "-o", out, "-q").exit_code == 1
+    pd.read_csv(out / "failures.csv").drop(columns=[FIRST_SEEN]).to_csv(out / "failures.csv", index=False)
+    assert invoke("width", inp, "-d", coco, "-o", out, "-q", "--accept-known").exit_code == 0
+    assert pd.read_csv(out / "failures.csv", dtype=str)[FIRST_SEEN].str.endswith("Z").all()
 
 
 # ---------------------------------------------------------------------------------------- stems
@@ -221,3 +325,21 @@ def test_a_cut_bag_is_reported_once_alone_and_in_a_folder_of_bags(tmp_path):
     assert r.exit_code == 0, r.output
     assert pd.read_csv(tmp_path / "many" / "failures.csv")["source"].tolist() == [str(cut)]
     assert invoke("disparity", drives, "--out", tmp_path / "many", "-q").exit_code == 1
+
+
+def test_stems_on_a_folder_of_bags_reports_a_cut_bag_once(tmp_path):
+    from test_stems_bags import realsense_bag
+    bags = tmp_path / "bags"
+    bags.mkdir()
+    realsense_bag(bags / "good.bag", n=2)
+    whole = realsense_bag(tmp_path / "rs.bag", n=6)
+    (bags / "cut.bag").write_bytes(whole.read_bytes()[: int(whole.stat().st_size * 0.6)])
+    args = ("stems", bags, "--out", tmp_path / "out", "--method", "dem", "-q")
+    assert invoke(*args, "--accept-known").exit_code == 1
+    fail = pd.read_csv(tmp_path / "out" / "failures.csv", dtype=str)
+    assert fail["source"].tolist() == [str(bags / "cut.bag")] and fail[FIRST_SEEN][0]
+    r = invoke(*args, "--accept-known")
+    assert r.exit_code == 0, r.output
+    assert pd.read_csv(tmp_path / "out" / "failures.csv", dtype=str)[FIRST_SEEN].tolist() == fail[FIRST_SEEN].tolist()
+    assert not (tmp_path / "out" / BATCH_LAST_FAILURES).exists()
+    assert invoke(*args).exit_code == 1

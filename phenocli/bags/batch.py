@@ -15,8 +15,8 @@ from typing import TYPE_CHECKING
 
 
 from ..atomic import check_out_folder
-from ..batch import (abs_source, begin_batch, check_batch_out, lacks_traits_beside_others, listed_sources, problem_text,
-                     refuse_batch_out)
+from ..batch import (Foreseen, abs_source, begin_batch, check_batch_out, lacks_traits_beside_others, no_traits_problem,
+                     problem_text, refuse_batch_out)
 from ..errors import EXIT_BAD_INPUT, EXIT_FAILED_FRAMES, PhenoError
 from ..reports import check_out_is_a_runs
 from .extract import ExtractOptions, ExtractResult, extract
@@ -137,14 +137,15 @@ def prepare_bags(bags: list[Path], out: Path, opts: ExtractOptions, single: bool
         parts = extraction_losses(res, run_out / "frames" / "failures.csv")
         if parts:
             damage = f"{'; '.join(parts)}; the {res.frames} frame(s) extracted were processed"
-            warning = f"{bag}: {damage}"
+            warning = f"{abs_source(bag)}: {damage}"
             log(f"phenocli: {warning}")
         runs.append(BagRun(bag, run_out, run_out / "frames", res, None, warning, damage))
     return runs
 
 
 def dry_run_lines(bags: list[Path], out: Path, opts: ExtractOptions, single: bool,
-                  needs_calibration: bool = True, counts: bool = False, accept_known: bool = False) -> DryRun:
+                  needs_calibration: bool = True, counts: bool = False, accept_known: bool = False,
+                  pipeline: str = "") -> DryRun:
     """What a run would extract from each bag, without extracting anything, and the exit code the
     run would have as far as opening the bags tells: 2 when no bag could be run, 1 when some could
     not or one is damaged (its frames up to the damage would be run), else 0. The checks are those
@@ -152,20 +153,16 @@ def dry_run_lines(bags: list[Path], out: Path, opts: ExtractOptions, single: boo
     the topics, ``--start`` against the bag's span, and (for a pipeline that reads depth and no
     ``--calib``) a CameraInfo topic for each camera; for a pipeline that ``counts``, a folder of
     bags where some have a position topic and some not (those would give no traits, and be
-    recorded). With ``accept_known`` a skipped or damaged bag that OUT's failures.csv names already
-    (:func:`listed_sources`) does not raise the code. PhenoError for bad options."""
+    recorded under ``pipeline``). With ``accept_known`` a problem that OUT's failures.csv holds
+    already (:class:`Foreseen`) does not raise the code. PhenoError for bad options."""
     from ..runner import DryRun
     from .extract import check_start
     from .reader import Bag
     from .topics import camera_info_for, choose_stereo
     if errs := opts.check():
         raise PhenoError(None, "; ".join(errs))
-    lines, skipped, damaged, placed, opened = [], 0, 0, [], []
-    known = listed_sources(out, single) if accept_known else None
-    new = known is None     # a problem foreseen that OUT's failures.csv does not name yet
-
-    def unlisted(bag: Path) -> bool:
-        return known is None or (str(bag) not in known and abs_source(bag) not in known)
+    lines, skipped, placed, opened = [], 0, [], []
+    foreseen = Foreseen(out, pipeline, accept_known, single)
     for bag, name in zip(bags, run_names(bags)):
         run_out = out if single else out / name
         try:
@@ -180,22 +177,27 @@ def dry_run_lines(bags: list[Path], out: Path, opts: ExtractOptions, single: boo
                 line = (f"bag {bag}: {b.info.kind} {b.info.storage}; stereo {left} + {right} "
                         f"({'?' if n is None else n} left images) -> would extract into {run_out / 'frames'}")
                 placed.append(has_position_topic(b.info, opts))
-                opened.append(bag)
+                opened.append((bag, run_out))
                 if counts and not placed[-1]:
                     line += " (no position topic: no traits)"
                 damage = b.damage or next((x for x in b.info.notes if x.startswith("damaged")), None)
-                if damage:
-                    damaged += 1
-                    new = new or unlisted(bag)
+                if damage:      # recorded as prepare_bags words it, after what it extracts
+                    foreseen.add(bag, damage if single else f"{abs_source(bag)}: {damage}", "extract", exact=False)
                     line += f" (up to the damage: {damage})"
                 lines.append(line)
         except PhenoError as exc:
             lines.append(f"bag {bag}: skipped: {exc}")
             skipped += 1
-            new = new or unlisted(bag)
-    mixed = counts and not single and lacks_traits_beside_others(placed)
-    if mixed:
-        new = new or any(unlisted(b) for b, has in zip(opened, placed) if not has)
-    code = (EXIT_BAD_INPUT if skipped == len(bags) else
-            EXIT_FAILED_FRAMES if (skipped or damaged or mixed) and new else 0)
+            foreseen.add(bag, problem_text(exc), "extract")
+    if counts and not single and lacks_traits_beside_others(placed):
+        for (bag, run_out), has in zip(opened, placed):
+            if not has:
+                foreseen.add(bag, no_traits_problem(BAG_POSITIONS, run_out))
+    code = 0
+    if skipped == len(bags):
+        code = EXIT_BAD_INPUT
+    elif foreseen.problems and foreseen.any_new():
+        code = EXIT_FAILED_FRAMES
+    elif foreseen.problems:
+        lines.append(f"every problem foreseen is in {out / 'failures.csv'} already: accepted (--accept-known)")
     return DryRun(lines, code)

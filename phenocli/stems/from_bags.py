@@ -85,7 +85,7 @@ def run_stems_on_bags(bags: list[Path], single: bool, out: Path, opts: ExtractOp
                 log(f"  note: {note}")
             lost = extraction_losses(ext, run_out / "frames" / "failures.csv", "image(s)", "grey or undecodable")
             if lost:
-                run.warning = f"{bag}: {'; '.join(lost)}; the {ext.frames} image(s) extracted were processed"
+                run.warning = f"{abs_source(bag)}: {'; '.join(lost)}; the {ext.frames} image(s) extracted were processed"
                 log(f"phenocli: {run.warning}")
                 batch_rows.append((abs_source(bag), "extract", run.warning))
             source = {"bag": str(Path(bag).resolve()), "topic": ext.left_topic,

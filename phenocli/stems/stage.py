@@ -33,6 +33,7 @@ import pandas as pd
 
 from .. import __version__
 from ..atomic import Throttled, atomic_write_bytes, check_out_folder, refuse_unowned
+from ..batch import problem_text, refuse_batch_out
 from ..errors import PhenoError
 from ..imagefiles import read_image, read_raw
 from ..inputs import IMAGE_EXTS
@@ -198,7 +199,6 @@ def _check_ours(out: Path) -> None:
     marks the folder as its own: a labelled dataset's masks/ (as ``phenocli stems-synth`` writes),
     another run's frames/ or another tool's run.json are never overwritten or removed; nor is a
     batch's OUT, which holds runs rather than being one."""
-    from ..batch import refuse_batch_out
     refuse_batch_out(out)
     refuse_unowned(out, STATE, ("run.json", "stems.csv", "metrics.csv", "failures.csv"), ("masks", "overlays", "frames"),
                    "not written by phenocli stems (--out has no .phenocli/stems_state.json), and a run would "
@@ -436,7 +436,7 @@ def run_prepared(setup: StemsSetup, input: Path, out: Path, source: dict | None 
             try:
                 image = read_image(path)
             except PhenoError as exc:
-                res.failures.append((name, str(exc)))
+                res.failures.append((name, problem_text(exc)))
                 _forget(out, name, files)       # its masks from an earlier run are not this image's
                 continue
             sig = sigs[name]
@@ -466,12 +466,12 @@ def run_prepared(setup: StemsSetup, input: Path, out: Path, source: dict | None 
                                    cv2.imencode(".png", overlay(image, masks[methods[0]]))[1].tobytes())
             if truth is not None:
                 if name not in truths:
-                    res.failures.append((name, f"no truth mask {Path(truth) / (name + '.png')}"))
+                    res.failures.append((name, f"no truth mask {Path(truth).absolute() / (name + '.png')}"))
                     continue
                 try:
                     t = read_truth(truths[name], image.shape[:2])
                 except PhenoError as exc:
-                    res.failures.append((name, str(exc)))
+                    res.failures.append((name, problem_text(exc)))
                     continue
                 for m in methods:
                     tp, fp, fn = pixel_counts(masks[m], t)
