@@ -644,6 +644,19 @@ STOPPED = {130: "Ctrl-C (SIGINT)", 143: "SIGTERM"}   # exit status -> what stopp
 RESUMABLE = {"width", "count", "detect", "segment", "disparity", "run", "stems", "extract"}
 
 
+def _after_stop(argv: list[str]) -> str:
+    """What a stopped command leaves to go on from, for its 'stopped by' line."""
+    command = next((a for a in argv if not a.startswith("-")), None)
+    if command in RESUMABLE:
+        return ": what was finished is kept, and a rerun goes on from there"
+    out = next((a.split("=", 1)[1] for a in argv if a.startswith("--out=")), None)
+    if out is None and "--out" in argv[:-1]:
+        out = argv[argv.index("--out") + 1]
+    if command == "train" and out and argv[1:2] in (["detector"], ["segmenter"]):
+        return f": the last finished epoch is in {out}.ckpt, and the same command with --resume {out}.ckpt goes on"
+    return ""
+
+
 def main_entry() -> None:
     """The console script: unexpected errors become one line (PHENOCLI_DEBUG=1 shows the traceback)."""
     import os
@@ -652,9 +665,7 @@ def main_entry() -> None:
         app()
     except SystemExit as stop:
         if stop.code in STOPPED:    # a cron log must show that the run was cut short, not finished
-            resumes = next((a for a in sys.argv[1:] if not a.startswith("-")), None) in RESUMABLE
-            typer.echo(f"phenocli: stopped by {STOPPED[stop.code]}"
-                       + (": what was finished is kept, and a rerun goes on from there" if resumes else ""), err=True)
+            typer.echo(f"phenocli: stopped by {STOPPED[stop.code]}{_after_stop(sys.argv[1:])}", err=True)
         raise
     except Exception as exc:  # a bug or an unforeseen input: still one line, and a distinct exit code
         if os.environ.get("PHENOCLI_DEBUG"):

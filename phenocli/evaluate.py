@@ -22,6 +22,33 @@ from .stages.count import frame_intervals, on_stretches, seen_stretches
 
 OUTPUTS = ("metrics.csv", "width_errors.csv", "plots.csv", "width_scatter.png", "width_errors.png",
            "counts_per_plot.png", "evaluation.json")
+SCORED = ("stalks.csv", "detections.json", "frames.csv", "plots.csv", "row_stalks.csv")   # the run's files it reads
+
+
+def _scored_sha256(run_dir: Path) -> dict[str, str]:
+    from .reports import sha256_file
+    return {name: sha256_file(Path(run_dir) / name) for name in SCORED if (Path(run_dir) / name).is_file()}
+
+
+def clear_stale_evaluation(run_dir: Path, redone: bool) -> str | None:
+    """Remove ``run_dir``/evaluation/ (the figures ``phenocli evaluate`` writes there by default)
+    when the run's files it scored have changed since (``redone``: frames were processed again, for
+    an evaluation that predates the record of those files); return the warning to give, or None.
+    Figures of an earlier run's outputs must not pass for this run's."""
+    folder = Path(run_dir) / "evaluation"
+    record = folder / "evaluation.json"
+    if not record.is_file():
+        return None
+    try:
+        scored = json.loads(record.read_text()).get("scored_sha256")
+    except (OSError, ValueError):
+        scored = None
+    if scored is None and not redone or scored is not None and scored == _scored_sha256(run_dir):
+        return None
+    for name in OUTPUTS:
+        (folder / name).unlink(missing_ok=True)
+    return (f"{folder}: removed the evaluation of this run's earlier outputs, which have changed since "
+            "(run phenocli evaluate again)")
 
 
 def check_truth_coco(path: Path) -> dict:
@@ -276,19 +303,23 @@ def _truth_height_cm(truth_coco: Path, data: dict) -> float | None:
 
 
 def _check_sizes(run_dets: dict | None, truth_coco: Path, data: dict) -> None:
-    """PhenoError when the truth labels the run's frames (``run_dets``: its detections.json, parsed)
-    at another image size (every frame both list): its boxes would match none of the run's, and the
-    figures would read as a failed detector."""
+    """PhenoError naming the truth when it labels one of the run's frames (``run_dets``: its
+    detections.json, parsed) at another image size: its boxes would match none of the run's there,
+    and the figures would read as a failed detector (or, for every frame, truth of other images)."""
     try:
         ran = {frame_name_of(im["file_name"]): (im["width"], im["height"]) for im in run_dets["images"]}
     except (KeyError, TypeError):
         return
     both = [(n, (im.get("width"), im.get("height")), ran[n]) for im in data["images"]
             if (n := frame_name_of(im["file_name"])) in ran]
-    if both and all(t != r for _, t, r in both):
-        name, (tw, th), (rw, rh) = both[0]
-        raise PhenoError(Path(truth_coco), f"labels {name} at {tw}×{th}, the run's frames are {rw}×{rh}: is it the "
-                                           "truth of images at another size?")
+    wrong = [b for b in both if b[1] != b[2]]
+    if wrong:
+        name, (tw, th), (rw, rh) = wrong[0]
+        every = len(wrong) == len(both)
+        raise PhenoError(Path(truth_coco), f"labels {name} at {tw}×{th}, "
+                         + (f"the run's frames are {rw}×{rh}: is it the truth of images at another size?" if every else
+                            f"the run's frame is {rw}×{rh} ({len(wrong)} of the {len(both)} frames both list "
+                            "differ so): fix its images' width and height"))
 
 
 def _runs_inside(folder: Path) -> str:
@@ -436,6 +467,8 @@ def evaluate_run(run_dir: Path, truth_coco: Path, row_csv: Path | None, out: Pat
         "run_height_cm": run_h, "truth_height_cm": truth_h,
         "match_iou": 0.5, "det_score_threshold": 0.5,   # detection_figures and width_errors as called above
         "frames_scored": len(truth), "notes": notes,
+        "scored_sha256": _scored_sha256(run_dir),    # a rerun whose outputs differ removes this evaluation
+        "weights": (json.loads(run_json.read_text()).get("weights") if run_json.exists() else None),
     }
     for name in OUTPUTS:   # figures of an earlier evaluation in this folder must not pass for this one's
         (out / name).unlink(missing_ok=True)

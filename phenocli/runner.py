@@ -243,6 +243,12 @@ class Run:
             elif p.get("weights"):
                 self._warn(f"{p['weights']}: segmenter weights not used, since every box of {opts.detections} has "
                            "its mask and segment.keep_existing is true")
+        for kind, (_, info) in self.models.items():
+            if (meta := info.get("meta") or {}).get("complete") is False:
+                # the file a training run keeps while it runs: usable, but not what it was meant to give
+                self._warn(f"{info['path']}: {kind} weights of a training run that stopped after epoch "
+                           f"{meta.get('epochs_run')} of {meta.get('epochs')} (complete: false): finish it with "
+                           f"`phenocli train {kind} ... --resume {info['path']}.ckpt`")
         # positions and plots are the count's: a run without it does not read them (a photo folder
         # may hold a frames.csv of its own kind)
         counts = pipeline.params("count") is not None
@@ -768,6 +774,9 @@ class Run:
                           "warnings": self.warnings}
         self.result.skipped_inputs = len(self.disc.skipped)
         self.result.source_problems = len(self.opts.source_problems)
+        from .evaluate import clear_stale_evaluation
+        if stale := clear_stale_evaluation(self.out, redone=self.result.done > 0):
+            self._warn(stale)
         atomic_write_json(prov, self.out / "run.json")
         self.result.outputs.append(self.out / "run.json")
         return self.result

@@ -567,7 +567,8 @@ def test_resume_refuses_other_data_and_names_only_what_the_call_changed(tmp_path
     with pytest.raises(KeyboardInterrupt):
         T.train_segmenter(other, tmp_path / "a.pt", epochs=3, batch_size=1, **{**kw, "log": interrupt})
     assert any("an earlier run's checkpoint) is replaced at the end of this run's first epoch" in m for m in msgs)
-    assert any(m == f"note: {tmp_path / 'a.pt'} exists and is replaced by this run's weights when it ends" for m in msgs)
+    assert any(m.startswith(f"note: {tmp_path / 'a.pt'} exists and is replaced by this run's weights when it ends (a run "
+                            "stopped before then leaves it as it is") for m in msgs)
     # ... and resuming that checkpoint with the new data is refused: the weights would be labelled as
     # trained on images they never saw
     with pytest.raises(PhenoError, match=r"a.pt.ckpt: holds a run on other images \(.*scene\) than --data gives"
@@ -765,9 +766,8 @@ def test_an_image_with_no_object_is_a_negative_not_a_crash(tmp_path):
     assert s["boxes"].shape == (0, 4) and s["masks"].shape == (0, H, W) and s["has_mask"].shape == (0,)
 
 
-def test_cvat_export_layout_and_crowd_masks(tmp_path):
-    # Datumaro (CVAT's COCO export): images/SUBSET/, annotations/instances_SUBSET.json, masks as crowd RLE
-    folder = tmp_path / "export"
+def write_cvat_export(folder: Path) -> Path:
+    """Datumaro (CVAT's COCO export): images/SUBSET/, annotations/instances_SUBSET.json, masks as crowd RLE."""
     write_png(folder / "images" / "default" / "f.png", stalk_image([(20, 10, 30, 80)]))
     m = np.zeros((H, W), bool)
     m[10:80, 20:30] = True
@@ -777,6 +777,11 @@ def test_cvat_export_layout_and_crowd_masks(tmp_path):
         "categories": [{"id": 1, "name": "stalk"}],
         "annotations": [{"id": 1, "image_id": 1, "category_id": 1, "bbox": [20, 10, 10, 70],
                          "segmentation": encode_rle(m), "iscrowd": 1}]}))
+    return folder
+
+
+def test_cvat_export_layout_and_crowd_masks(tmp_path):
+    folder = write_cvat_export(tmp_path / "export")
     ds = D.find_records(folder)
     assert ds.records[0].load()["boxes"].shape == (0, 4) and any("--crowd" in n for n in ds.notes)
     s = D.find_records(folder, crowd=True).records[0].load()

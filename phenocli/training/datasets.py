@@ -456,6 +456,8 @@ class _Tally:
     bare_labelme: int = 0                                   # LabelMe files with no shape kept ...
     labelme_files: int = 0
     other_labels: Counter = field(default_factory=Counter)  # ... and the labels their shapes had instead
+    left_out: Counter = field(default_factory=Counter)      # objects of classes --label does not take
+    crowd: int = 0                                          # crowd annotations of the class, skipped
 
 
 def _coco_records(path: Path, data: dict, root: Path, label: str | None, notes: list[str],
@@ -501,6 +503,8 @@ def _coco_records(path: Path, data: dict, root: Path, label: str | None, notes: 
             raise PhenoError(path, f"annotation {ann.get('id', k) if isinstance(ann, dict) else k} refers to an "
                                    "image_id that is not listed")
         if keep_cats is not None and ann.get("category_id") not in keep_cats:
+            if tally is not None:
+                tally.left_out[cats.get(ann.get("category_id"), f"category id {ann.get('category_id')}")] += 1
             continue
         if tally is not None:
             cid = ann.get("category_id")
@@ -541,6 +545,8 @@ def _coco_records(path: Path, data: dict, root: Path, label: str | None, notes: 
             det_id = k
         det = Detection(det_id, x, y, x + w, y + h, 1.0, polys, rle)
         shapes[ann["image_id"]].append((det, det.has_mask))
+    if crowd and tally is not None:
+        tally.crowd += crowd
     if crowd:
         notes.append(f"{path}: {crowd} crowd annotation(s) skipped (CVAT's COCO export marks every mask "
                      "as crowd: --crowd reads them as objects)")
@@ -580,21 +586,26 @@ def _labelme_record(path: Path, data: dict, root: Path, label: str | None, notes
             ip = path.with_suffix(".png")
     groups: dict = {}
     skipped: dict[str, int] = {}
+    few: dict[str, int] = {}          # polygons of under 3 points, rectangles of under 2
     others: Counter = Counter()
     for k, s in enumerate(data["shapes"]):
         if not isinstance(s, dict):
             raise PhenoError(path, f"shape {k} is not an object")
         if label is not None and not label_matches(s.get("label"), label):
             others[str(s.get("label"))] += 1
+            if tally is not None:
+                tally.left_out[str(s.get("label"))] += 1
             continue
         kind = s.get("shape_type") or "polygon"
         try:
             pts = np.asarray(s.get("points", []), float).reshape(-1, 2)
         except (TypeError, ValueError):
             raise PhenoError(path, f"shape {k} ('{s.get('label')}') has points that are not [x, y] pairs") from None
-        if kind not in ("polygon", "rectangle") or (kind == "polygon" and len(pts) < 3) or \
-                (kind == "rectangle" and len(pts) < 2):
+        if kind not in ("polygon", "rectangle"):
             skipped[kind] = skipped.get(kind, 0) + 1
+            continue
+        if (kind == "polygon" and len(pts) < 3) or (kind == "rectangle" and len(pts) < 2):
+            few[kind] = few.get(kind, 0) + 1
             continue
         gid = s.get("group_id")
         key = (s.get("label"), gid) if gid is not None else ("#", k)
@@ -603,6 +614,9 @@ def _labelme_record(path: Path, data: dict, root: Path, label: str | None, notes
         groups.setdefault(key, []).append((kind, pts))
     for kind, n in skipped.items():
         notes.append(f"{path}: {n} '{kind}' shape(s) skipped (only polygons and rectangles are read)")
+    for kind, n in few.items():
+        notes.append(f"{path}: {n} {kind}(s) skipped: a {kind} needs at least {3 if kind == 'polygon' else 2} "
+                     "points")
     shapes = []
     for k, parts in enumerate(groups.values()):
         polys = [p.ravel().tolist() for kind, p in parts if kind == "polygon"]
@@ -795,7 +809,14 @@ def find_records(data: str | Path | list, *, label: str | None = None, colour=No
         raise PhenoError(found[0][0], f"mask PNGs have no labels for --label {label!r}: they mark the object by "
                                       "its colour (--colour R,G,B)")
     if label is not None and not any(r.shapes for r in records if r.fmt != "masks"):
-        raise PhenoError(found[0][0], f"no object is labelled '{label}'")
+        raise PhenoError(found[0][0], f"no object is labelled '{label}'" + (
+            f" but crowd annotations ({tally.crowd}): CVAT's COCO export marks every mask as crowd, and --crowd "
+            "reads them as objects" if tally.crowd else ""))
+    if label is not None and tally.left_out:
+        taken = ", ".join(f"'{n}' ({c})" for n, c in tally.left_out.most_common(6))
+        notes.append(f"{root}: objects labelled otherwise than '{label}' are background in the images they are "
+                     f"in: {taken}" + (", …" if len(tally.left_out) > 6 else "")
+                     + " (if some are the same class spelt otherwise, give a --label pattern that takes them)")
     if label is None:
         _check_one_class(tally.classes, root)
     if tally.bare_labelme:

@@ -235,7 +235,8 @@ def evaluate_segmenter(model, snips, device, height: int | None = None, max_widt
 
 
 def is_better(value: float, best: float | None) -> bool:
-    """Whether a validation figure beats the best so far (NaN never does; any number beats None)."""
+    """Whether a validation figure is as good as the best so far or better (NaN never is; any number
+    beats None): on a tie the later epoch, trained longer, is kept."""
     if value is None or (isinstance(value, float) and math.isnan(value)):
         return best is None
-    return best is None or (isinstance(best, float) and math.isnan(best)) or value > best
+    return best is None or (isinstance(best, float) and math.isnan(best)) or value >= best

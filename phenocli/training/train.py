@@ -43,6 +43,7 @@ Choices:
 from __future__ import annotations
 
 import argparse
+import hashlib
 import inspect
 import json
 import math
@@ -285,8 +286,12 @@ def _train(kind: str, data, out, *, epochs, batch_size, lr, device, resume, val_
             log(f"resuming: using the checkpoint's {', '.join(differ)} (they differ from this call's)")
     elif ckpt_path.is_file():
         log(f"note: {ckpt_path} (an earlier run's checkpoint) is replaced at the end of this run's first epoch")
-    if out.is_file():
-        log(f"note: {out} exists and is replaced by this run's weights when it ends")
+    # weights that were there before this run (not the run being resumed) are not touched until it
+    # ends: a new run stopped half-way must not leave a half-trained model where a good one was
+    keep_old_out = out.is_file() and resume is None
+    if keep_old_out:
+        log(f"note: {out} exists and is replaced by this run's weights when it ends (a run stopped before "
+            f"then leaves it as it is; --resume {ckpt_path} goes on)")
 
     if kind == "detector":
         s_opt, s_lr, s_wd = "sgd", 0.0025 * settings["batch_size"], 1e-4
@@ -317,6 +322,7 @@ def _train(kind: str, data, out, *, epochs, batch_size, lr, device, resume, val_
     for note in ds.notes:
         log(f"note: {note}")
     check_records(ds.records, progress)
+    labels_sha = labels_sha256(ds.records)
     train_recs, val_recs = split(ds.records, settings["val_fraction"], settings["seed"])
     if not val_recs:
         log("note: no validation images (one image, or val_fraction 0): validating on the training images")
@@ -356,6 +362,7 @@ def _train(kind: str, data, out, *, epochs, batch_size, lr, device, resume, val_
     scaler = torch.amp.GradScaler("cuda") if use_amp else None
 
     start, best, best_epoch, best_state, best_metrics, history, resumed = 0, None, None, None, None, [], []
+    command = list(sys.argv)    # the run's own command: a resumed run keeps its first one (resumed[] the others)
     if ckpt is not None:
         model.load_state_dict(ckpt["model"])
         opt.load_state_dict(ckpt["optimizer"])
@@ -382,6 +389,12 @@ def _train(kind: str, data, out, *, epochs, batch_size, lr, device, resume, val_
             # weights trained on one set and labelled as trained on another would mislead: a new run
             # on other data starts from these weights with --init instead
             raise _other_data(resume, ckpt)
+        if ckpt.get("labels_sha256") and ckpt["labels_sha256"] != labels_sha:
+            raise PhenoError(resume, "the labels have changed since this checkpoint was written (the same images, "
+                                     "other annotations): its epochs were trained on the old ones, so the weights "
+                                     "would be recorded as trained on labels they never saw; start a new run from "
+                                     "its weights with --init instead")
+        command = ckpt.get("command") or command
         if start >= epochs:   # a finished run: its model (the last epoch's, or the best) is written as it is
             log(f"{resume}: its run has done {start} of {epochs} epoch(s), so nothing is trained (--epochs N, more "
                 f"than {start}, trains on); {out} is written from it (kept: {keep})")
@@ -447,8 +460,8 @@ def _train(kind: str, data, out, *, epochs, batch_size, lr, device, resume, val_
     def meta_now(last_epoch: int, complete: bool) -> dict:
         kept_epoch, kept_metrics = kept()
         return _plain({
-            "kind": kind, "command": list(sys.argv), "phenocli": __version__, "torch": torch.__version__,
-            "data": _data_paths(data),
+            "kind": kind, "command": command, "phenocli": __version__, "torch": torch.__version__,
+            "data": _data_paths(data), "labels_sha256": labels_sha,
             "sources": ds.sources,
             "images": {"total": len(ds.records), "train": len(train_recs), "val": len(val_recs)},
             "validated_on_training_images": val_recs is train_recs,
@@ -505,7 +518,7 @@ def _train(kind: str, data, out, *, epochs, batch_size, lr, device, resume, val_
             best, best_epoch, best_metrics = value, epoch, _plain(metrics)
             best_state = _state_cpu(model)
         # the model kept so far is usable if training stops (the last epoch's file: below)
-        if (improved or keep == "last") and epoch < epochs - 1:
+        if (improved or keep == "last") and epoch < epochs - 1 and not keep_old_out:
             sha = _save_weights(out, model, kind, cfg_for_save, meta_now(epoch, False))
         _save_checkpoint(ckpt_path, {
             "format": "phenocli-train-checkpoint", "version": CHECKPOINT_VERSION, "kind": kind,
@@ -515,6 +528,7 @@ def _train(kind: str, data, out, *, epochs, batch_size, lr, device, resume, val_
             "best_state": None if best_epoch == epoch else best_state, "history": history,
             "settings": settings, "val_names": [r.name for r in val_recs], "resumed": resumed,
             "train_names": [r.name for r in train_recs], "data": _data_paths(data),
+            "labels_sha256": labels_sha, "command": command,
         })
         log(f"epoch {epoch + 1}/{epochs}  loss {stats['loss']:.4f}  lr {stats['lr']:.2e}  val {_fmt(metrics, show)}"
             f"{'  (best)' if improved else ''}  {time.time() - t0:.1f} s")
@@ -535,6 +549,18 @@ def _train(kind: str, data, out, *, epochs, batch_size, lr, device, resume, val_
             "kept_epoch": None if kept_epoch is None else kept_epoch + 1,
             "epochs_run": last + 1, "weights": str(out), "checkpoint": str(ckpt_path), "sha256": sha,
             "train_images": len(train_recs), "val_images": len(val_recs), "history": history}
+
+
+def labels_sha256(records) -> str:
+    """sha256 over the annotation files (or mask files) the records were read from, by name and
+    content: what a resumed run checks its labels against, and the weights' meta records."""
+    h = hashlib.sha256()
+    for src in sorted({str(r.source) for r in records}):
+        h.update(f"{Path(src).name}\0".encode())
+        with open(src, "rb") as fh:
+            for block in iter(lambda: fh.read(1 << 20), b""):
+                h.update(block)
+    return h.hexdigest()
 
 
 def _other_data(resume: Path, ckpt: dict) -> PhenoError:
