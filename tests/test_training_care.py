@@ -168,3 +168,16 @@ def test_a_pipeline_warns_of_weights_whose_training_did_not_finish(tmp_path):
     assert "training run that stopped after epoch 2 of 8 (complete: false)" in r.output and "--resume" in r.output
     warnings = json.loads((out / "run.json").read_text())["result"]["warnings"]
     assert any("complete: false" in w for w in warnings)
+
+
+def test_threads_limits_torch_and_zero_is_refused(tmp_path, stand_ins, capsys):
+    data = write_coco_folder(tmp_path / "scene", 3)
+    was = torch.get_num_threads()
+    try:
+        assert T.main(["segmenter", "--data", str(data), "--out", str(tmp_path / "s.pt"), "--epochs", "1",
+                       "--workers", "0", "--threads", "1", "-q"]) == 0
+        assert torch.get_num_threads() == 1
+    finally:
+        torch.set_num_threads(was)
+    assert T.main(["segmenter", "--data", str(data), "--out", str(tmp_path / "t.pt"), "--threads", "0", "-q"]) == 2
+    assert "--threads must be >= 1" in capsys.readouterr().err

@@ -668,7 +668,8 @@ def _load_config(text: str | None):
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="phenocli train",
-                                 description="Train the stalk detector or segmenter on your own labels.")
+                                 description="Train the stalk detector or segmenter on your own labels (the stem "
+                                             "Mask R-CNNs: phenocli train stems|cascade --help).")
     ap.add_argument("kind", choices=["detector", "segmenter"])
     ap.add_argument("--data", required=True, action="append",
                     help="labels: COCO/LabelMe/mask-PNG folder or file (repeat to combine)")
@@ -712,8 +713,15 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--keep", choices=["best", "last"], default="best",
                     help="which epoch's model OUT holds: the best on validation (AP50 / pixel IoU) or the "
                          "last (the end of the learning-rate schedule)")
+    ap.add_argument("--threads", type=int, default=None,
+                    help="CPU threads torch may use (default: all; fewer leave room on a shared machine)")
     ap.add_argument("-q", "--quiet", action="store_true", help="no progress bars")
     a = ap.parse_args(argv)
+    if a.threads is not None:
+        if a.threads < 1:
+            print(f"phenocli: --threads must be >= 1, got {a.threads}", file=sys.stderr)
+            return 2
+        torch.set_num_threads(a.threads)
     kw = dict(lr=a.lr, device=a.device, resume=a.resume, val_fraction=a.val_fraction, seed=a.seed,
               image_size=a.image_size, progress=not a.quiet, label=a.label, colour=a.colour, tolerance=a.tolerance,
               min_area=a.min_area, merge_gap=a.merge_gap, optimizer=a.optimizer, weight_decay=a.weight_decay,
