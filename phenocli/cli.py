@@ -653,7 +653,8 @@ def _after_stop(argv: list[str]) -> str:
     if out is None and "--out" in argv[:-1]:
         out = argv[argv.index("--out") + 1]
     if command == "train" and out and argv[1:2] in (["detector"], ["segmenter"]):
-        return f": the last finished epoch is in {out}.ckpt, and the same command with --resume {out}.ckpt goes on"
+        return (f": {out}.ckpt is written after each epoch, and the same command with --resume {out}.ckpt goes on "
+                "from the last one finished")
     return ""
 
 
