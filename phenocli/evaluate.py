@@ -281,6 +281,40 @@ def _run_input_folder(run_dir: Path) -> Path | None:
     return Path(folder) if isinstance(folder, str) else None
 
 
+def _image_beside(folders: list[Path], rel: str) -> Path | None:
+    return next((f / rel for f in folders if (f / rel).is_file()), None)
+
+
+def other_images(source: Path | None, truth_coco: Path, data: dict, names: list[str], tries: int = 3) -> str | None:
+    """A note when the truth's images are not the run's frames although they share names: frame
+    names such as frame_0000 repeat from row to row and task to task, so another row's truth
+    would be scored by name alone. Compares the first ``tries`` scored frames whose image is found
+    both beside the truth (as its file_name says) and in the run's input folder (``source``)."""
+    if source is None:
+        return None
+    truth_dir = Path(truth_coco).parent
+    beside = [truth_dir.parent, truth_dir, truth_dir / "images"]
+    by_name = {frame_name_of(im["file_name"]): str(im["file_name"]).replace("\\", "/") for im in data["images"]}
+    compared = differ = 0
+    example = None
+    for name in names:
+        t = _image_beside(beside, by_name.get(name, ""))
+        r = next((p for pat in (f"left/{name}.*", f"{name}_left.*", f"images/{name}.*", f"{name}.*")
+                  for p in sorted(Path(source).glob(pat)) if p.is_file()), None)
+        if t is None or r is None:
+            continue
+        compared += 1
+        if t.resolve() != r.resolve() and (t.stat().st_size != r.stat().st_size or t.read_bytes() != r.read_bytes()):
+            differ += 1
+            example = example or (t, r)
+        if compared == tries:
+            break
+    if compared and differ == compared:
+        return (f"the truth's images are not the run's frames, though their names agree (e.g. {example[0]} and "
+                f"{example[1]} differ): is it another folder's truth? The figures compare other images")
+    return None
+
+
 def _run_height_cm(run_dir: Path) -> float | None:
     """The height (cm above the ground) a run measured widths at, from its run.json; None unknown."""
     try:
@@ -414,6 +448,8 @@ def evaluate_run(run_dir: Path, truth_coco: Path, row_csv: Path | None, out: Pat
     rows.append(("det_n_frames", len(truth), ""))
     files: dict[str, object] = {}     # name in OUT -> DataFrame (CSV) or PNG image
     notes = []
+    if (other := other_images(source, truth_coco, data, sorted(truth))) is not None:
+        notes.append(other)
     if stalks is not None:
         tb = truth_boxes(truth_coco, data)
         tb = tb[tb["frame"].isin(list(pred))]

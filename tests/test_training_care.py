@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import json
 
+import cv2
 import pandas as pd
 import pytest
 import torch
@@ -181,3 +182,23 @@ def test_threads_limits_torch_and_zero_is_refused(tmp_path, stand_ins, capsys):
         torch.set_num_threads(was)
     assert T.main(["segmenter", "--data", str(data), "--out", str(tmp_path / "t.pt"), "--threads", "0", "-q"]) == 2
     assert "--threads must be >= 1" in capsys.readouterr().err
+
+
+def test_another_folders_truth_with_the_same_frame_names_gets_a_note(tmp_path):
+    run = CliRunner()
+    coco_a = write_input_folder(tmp_path / "row_a")
+    coco_c = write_input_folder(tmp_path / "row_c")
+    for f in (tmp_path / "row_c" / "left").glob("*.png"):        # another row's images under the same names
+        cv2.imwrite(str(f), 255 - cv2.imread(str(f)))
+    (tmp_path / "row_a" / "truth").mkdir()
+    truth_a = tmp_path / "row_a" / "truth" / "coco.json"        # beside its images, as phenocli synth lays it
+    truth_a.write_text(coco_a.read_text())
+    assert run.invoke(app, ["width", str(tmp_path / "row_c"), "-d", str(coco_c), "-o", str(tmp_path / "out"),
+                            "-q"]).exit_code == 0
+    r = run.invoke(app, ["evaluate", str(tmp_path / "out"), "--truth", str(truth_a)])
+    assert r.exit_code == 0 and "is it another folder's truth?" in r.output, r.output
+    (tmp_path / "row_c" / "truth").mkdir()
+    truth_c = tmp_path / "row_c" / "truth" / "coco.json"
+    truth_c.write_text(coco_c.read_text())
+    r = run.invoke(app, ["evaluate", str(tmp_path / "out"), "--truth", str(truth_c)])
+    assert r.exit_code == 0 and "another folder's truth" not in r.output, r.output
