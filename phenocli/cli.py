@@ -463,8 +463,9 @@ def extract(bag: Path = typer.Argument(..., help="A ROS bag: .bag, .bag.active, 
 def stems(input: Path = typer.Argument(..., help="Folder of colour images (or its images/ or left/ folder), a ROS "
                                        "bag (.bag, .mcap, .db3, ROS 2 bag folder) or a folder of bags."),
           out: Path = OutOpt,
-          method: str = typer.Option("hybrid", "--method", help="dem, maskrcnn, cascade or hybrid; several "
-                                     "comma-separated (the first one's masks go to OUT/masks/)."),
+          method: Optional[list[str]] = typer.Option(None, "--method", help="dem, maskrcnn, cascade or hybrid "
+                                                     "(default hybrid); several comma-separated or repeated "
+                                                     "(the first one's masks go to OUT/masks/)."),
           truth: Optional[Path] = typer.Option(None, "--truth", help="Folder of binary stem masks NAME.png: "
                                                "writes OUT/metrics.csv (pixel P/R/F1)."),
           overlays: bool = typer.Option(False, "--overlays", help="Write OUT/overlays/NAME.png with the stems painted red."),
@@ -485,7 +486,7 @@ def stems(input: Path = typer.Argument(..., help="Folder of colour images (or it
     from .stems.stage import parse_dem_params, parse_methods, prepare_stems, run_prepared
     log = lambda t: typer.echo(t, err=True)   # noqa: E731
     try:
-        methods = parse_methods(method)
+        methods = parse_methods(",".join(method or ["hybrid"]))
         bags = stems_bags(input, log)
         if bags is None and input.exists() and (topic is not None or start is not None or end is not None or every != 1):
             raise PhenoError(input, "--topic, --start, --end and --every are for bags, and this is a folder of images")

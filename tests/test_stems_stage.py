@@ -425,7 +425,7 @@ def test_files_stems_did_not_write_are_never_overwritten_or_removed(tmp_path):
     # into the dataset itself, whose masks/ is the truth: refused, the truth as it was
     r = runner.invoke(app, ["stems", str(data), "--out", str(data), "--method", "dem", "-q"])
     assert r.exit_code == 2 and r.output.count("\n") == 1
-    assert r.output.startswith(f"phenocli: {data / 'masks'}: holds files phenocli stems did not write")
+    assert r.output.startswith(f"phenocli: {data}: --out is the input folder")
     assert {p.name: p.read_bytes() for p in (data / "masks").iterdir()} == truth
     # a folder holding the user's own masks, or another tool's report
     mine = tmp_path / "mine"

@@ -83,6 +83,13 @@ def find_images(folder: Path) -> list[Path]:
     raise PhenoError(folder, f"no images found (looked for {', '.join(IMAGE_EXTS)} in it, images/ and left/)")
 
 
+def is_grey(image: np.ndarray) -> bool:
+    """Whether a BGR image holds no colour: its three channels are equal everywhere (a one-channel
+    file comes out so), where green minus red is 0 and every colour test fails alike."""
+    return image.ndim == 2 or (np.array_equal(image[..., 0], image[..., 1])
+                               and np.array_equal(image[..., 1], image[..., 2]))
+
+
 def parse_methods(text: str) -> list[str]:
     methods = [m.strip().lower() for m in text.split(",") if m.strip()]
     bad = [m for m in methods if m not in METHODS]
@@ -393,6 +400,10 @@ def run_prepared(setup: StemsSetup, input: Path, out: Path, source: dict | None 
         f = Path(folder).resolve()
         if written == f or written in f.parents:
             raise PhenoError(out, f"--out's masks/ would overlap {what} ({folder}): give another --out")
+    read_from = {Path(input).resolve()} | {p.parent.resolve() for p in images[:1]}   # INPUT, or its images/
+    if out.resolve() in read_from:
+        raise PhenoError(out, "--out is the input folder (or the folder of its images/): the run's masks/, "
+                              "reports and failures.csv would be written among the images; give another folder")
     _check_ours(out)
     started, previous = utc_now(), read_previous(out / "failures.csv")   # for first_seen_utc
     if truth is not None and any(p.stem == "ALL" for p in images):
@@ -435,6 +446,9 @@ def run_prepared(setup: StemsSetup, input: Path, out: Path, source: dict | None 
             name = path.stem
             try:
                 image = read_image(path)
+                if is_grey(image):
+                    raise PhenoError(path, "is a grey image, and the stem methods need colour (the duality-edge "
+                                           "method reads green minus red)")
             except PhenoError as exc:
                 res.failures.append((name, problem_text(exc)))
                 _forget(out, name, files)       # its masks from an earlier run are not this image's

@@ -32,6 +32,7 @@ from ..atomic import atomic_write
 from ..detections import decode_rle, rasterize_polygons
 from ..errors import PhenoError
 from ..imagefiles import read_image
+from ..inputs import IMAGE_EXTS
 from ..metrics import pixel_counts, pixel_metrics
 from ..models.detector import to_tensor
 from ..models.maskrcnn import build_stem_maskrcnn, stem_mask
@@ -75,9 +76,12 @@ def load_stem_set(folder: Path | str) -> list[dict]:
         return samples
     if not (folder / "images").is_dir() or not (folder / "masks").is_dir():
         raise PhenoError(folder, "expected coco.json, or images/ with masks/ (255 = stem)")
+    unmasked = []
     for p in sorted((folder / "images").iterdir()):
         m = folder / "masks" / f"{p.stem}.png"
         if not m.is_file():
+            if p.suffix.lower() in IMAGE_EXTS:
+                unmasked.append(p.name)
             continue
         image = read_image(p)
         truth = read_truth(m, image.shape[:2])   # as the evaluation reads it: RGBA, JPEG and 0/1 masks alike
@@ -86,6 +90,9 @@ def load_stem_set(folder: Path | str) -> list[dict]:
         samples.append({"name": p.stem, "image": image, "masks": masks, "truth": truth})
     if not samples:
         raise PhenoError(folder, "no image with a mask found")
+    if unmasked:   # an image not yet labelled is left out, not taken for one with no stem
+        print(f"note: {folder / 'images'}: {len(unmasked)} image(s) without a mask in masks/ left out, e.g. "
+              f"{unmasked[0]} (give an empty mask for an image that shows no stem)", file=sys.stderr)
     return samples
 
 
@@ -209,10 +216,10 @@ def train_stems(data, out, *, cascade: bool = False, epochs: int = 12, batch_siz
                                                                "history": history}, f))
     model.load_state_dict(best_state)
     from .. import __version__
-    meta = {"command": command or sys.argv, "data": str(data), "images": len(samples), "train": len(train_set),
+    meta = {"command": command or sys.argv, "data": str(Path(data).absolute()), "images": len(samples), "train": len(train_set),
             "validation": len(val_set), "cascade": cascade, "epochs": epochs, "epochs_run": epochs,
             "best_epoch": best["epoch"], "best": best, "history": history, "seconds": round(time.time() - t0),
-            "sources": [{"path": str(data), "format": fmt, "images": len(samples),
+            "sources": [{"path": str(Path(data).absolute()), "format": fmt, "images": len(samples),
                          "objects": int(sum(len(s["masks"]) for s in samples))}],
             "phenocli": __version__, "torch": torch.__version__, "init": str(init) if init else None}
     save_weights(out, model, KIND, config, meta)
