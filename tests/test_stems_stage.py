@@ -262,8 +262,16 @@ def test_stale_outputs_duplicate_names_dem_params_and_16_bit_images(folder, tmp_
     assert r.exit_code == 0
     assert (read_mask(out / "masks" / "deep.png") & truth).sum() / truth.sum() > 0.8
     cv2.imwrite(str(folder / "images" / "deep.jpg"), img)
+    r = runner.invoke(app, args + ["--method", "dem"])         # one stray copy does not stop the night's run
+    assert r.exit_code == 1, r.output
+    fail = pd.read_csv(out / "failures.csv").set_index("frame")
+    assert list(fail.index) == ["deep"] and "share the name 'deep'" in fail.loc["deep", "problem"]
+    assert not (out / "masks" / "deep.png").exists() and (out / "masks" / "img0.png").exists()
+    (folder / "images" / "deep.jpg").unlink()
+    (folder / "images" / "gone.png").symlink_to(folder / "images" / "nowhere.png")
     r = runner.invoke(app, args + ["--method", "dem"])
-    assert r.exit_code == 2 and "share the name 'deep'" in r.output and r.output.count("\n") == 1
+    assert r.exit_code == 1 and "is a link to nothing" in pd.read_csv(out / "failures.csv").set_index("frame").loc[
+        "gone", "problem"]
 
 
 def test_training_rejects_zero_epochs(tmp_path):

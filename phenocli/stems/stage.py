@@ -57,9 +57,12 @@ class StemsResult:
     outputs: list[Path] = field(default_factory=list)
 
 
-def find_images(folder: Path) -> list[Path]:
-    """The images of an input folder (or its images/ or left/ subfolder), sorted by name."""
+def find_images(folder: Path, problems: list[tuple[str, str]] | None = None) -> list[Path]:
+    """The images of an input folder (or its images/ or left/ subfolder), sorted by name. Images
+    that share a name (``a.png``, ``a.jpg``: their masks would overwrite each other) and links to
+    nothing are left out, each appended to ``problems`` as (name, problem) for failures.csv."""
     folder = Path(folder)
+    problems = [] if problems is None else problems
     from ..bags.reader import BAG_SUFFIXES, is_bag
     if folder.exists() and is_bag(folder):
         raise PhenoError(folder, "is a ROS bag, and this reads folders of images: give the bag to `phenocli stems`, "
@@ -71,15 +74,18 @@ def find_images(folder: Path) -> list[Path]:
         raise PhenoError(folder, "input is not a folder")
     for sub in (folder, folder / "images", folder / "left"):
         if sub.is_dir():
-            found = sorted(p for p in sub.iterdir() if p.is_file() and p.suffix.lower() in IMAGE_EXTS
-                           and not p.name.startswith("."))
-            if found:
+            named = sorted(p for p in sub.iterdir() if p.suffix.lower() in IMAGE_EXTS and not p.name.startswith("."))
+            found = [p for p in named if p.is_file()]
+            dead = [p for p in named if p.is_symlink() and not p.exists()]
+            if found or dead:
                 stems = [p.stem for p in found]
-                dup = sorted({n for n in stems if stems.count(n) > 1})
-                if dup:
-                    raise PhenoError(sub, f"images {', '.join(p.name for p in found if p.stem == dup[0])} share the "
-                                          f"name {dup[0]!r}: their masks would overwrite each other")
-                return found
+                dup = {n for n in stems if stems.count(n) > 1}
+                for n in sorted(dup):
+                    problems.append(
+                        (n, f"{Path(sub).absolute()}: images {', '.join(p.name for p in found if p.stem == n)} share "
+                            f"the name {n!r}, so their masks would overwrite each other: neither is run (rename one)"))
+                problems += [(p.stem, f"{p.absolute()}: is a link to nothing") for p in dead]
+                return [p for p in found if p.stem not in dup]
     raise PhenoError(folder, f"no images found (looked for {', '.join(IMAGE_EXTS)} in it, images/ and left/)")
 
 
@@ -386,7 +392,8 @@ def run_prepared(setup: StemsSetup, input: Path, out: Path, source: dict | None 
     """
     from tqdm import tqdm
 
-    images = find_images(input)
+    lost_here: list[tuple[str, str]] = []
+    images = find_images(input, lost_here)
     methods, truth, truths, overlays = setup.methods, setup.truth, setup.truths, setup.overlays
     models, dem_params, keys, weights_sha, paths = setup.models, setup.dem_params, setup.keys, setup.weights_sha, setup.paths
     score_threshold, force, progress, command = setup.score_threshold, setup.force, setup.progress, setup.command
@@ -436,7 +443,7 @@ def run_prepared(setup: StemsSetup, input: Path, out: Path, source: dict | None 
     recorded: dict[str, list[str]] = {}      # image name -> its files recorded by earlier runs
     for rel, e in files.items():
         recorded.setdefault(e[0], []).append(rel)
-    res = StemsResult(failures=list(source_failures or []))
+    res = StemsResult(failures=list(source_failures or []) + lost_here)
     rows, metric_rows = [], []
     pooled = {m: [0, 0, 0] for m in methods}
     # marks saved every few seconds and when the run stops, not after every image (see Throttled)
