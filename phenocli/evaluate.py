@@ -272,12 +272,18 @@ def r_squared(measured, truth) -> float:
     return 1.0 - float(((m - t) ** 2).sum()) / ss_tot if ss_tot > 0 else math.nan
 
 
-def _run_input_folder(run_dir: Path) -> Path | None:
-    """The input folder a run's run.json names (None without one)."""
+def _run_record(run_dir: Path) -> dict:
+    """The run's run.json, read once for what the evaluation takes from it ({} without one)."""
     try:
-        folder = json.loads((run_dir / "run.json").read_text()).get("inputs", {}).get("folder")
-    except (OSError, ValueError, AttributeError):
-        return None
+        run = json.loads((run_dir / "run.json").read_text())
+    except (OSError, ValueError):
+        return {}
+    return run if isinstance(run, dict) else {}
+
+
+def _run_input_folder(run: dict) -> Path | None:
+    """The input folder a run's run.json (``run``, parsed) names (None without one)."""
+    folder = (run.get("inputs") or {}).get("folder") if isinstance(run.get("inputs"), dict) else None
     return Path(folder) if isinstance(folder, str) else None
 
 
@@ -295,19 +301,21 @@ def other_images(source: Path | None, truth_coco: Path, data: dict, names: list[
     truth_dir = Path(truth_coco).parent
     beside = [truth_dir.parent, truth_dir, truth_dir / "images"]
     by_name = {frame_name_of(im["file_name"]): str(im["file_name"]).replace("\\", "/") for im in data["images"]}
-    compared = differ = 0
+    looked = compared = differ = 0
     example = None
     for name in names:
         t = _image_beside(beside, by_name.get(name, ""))
+        if t is None:       # (a cheap test: the input folder is globbed only for frames the truth has beside it)
+            continue
         r = next((p for pat in (f"left/{name}.*", f"{name}_left.*", f"images/{name}.*", f"{name}.*")
                   for p in sorted(Path(source).glob(pat)) if p.is_file()), None)
-        if t is None or r is None:
-            continue
-        compared += 1
-        if t.resolve() != r.resolve() and (t.stat().st_size != r.stat().st_size or t.read_bytes() != r.read_bytes()):
-            differ += 1
-            example = example or (t, r)
-        if compared == tries:
+        looked += 1
+        if r is not None:
+            compared += 1
+            if t.resolve() != r.resolve() and (t.stat().st_size != r.stat().st_size or t.read_bytes() != r.read_bytes()):
+                differ += 1
+                example = example or (t, r)
+        if looked == tries:
             break
     if compared and differ == compared:
         return (f"the truth's images are not the run's frames, though their names agree (e.g. {example[0]} and "
@@ -315,12 +323,13 @@ def other_images(source: Path | None, truth_coco: Path, data: dict, names: list[
     return None
 
 
-def _run_height_cm(run_dir: Path) -> float | None:
-    """The height (cm above the ground) a run measured widths at, from its run.json; None unknown."""
+def _run_height_cm(run: dict) -> float | None:
+    """The height (cm above the ground) a run measured widths at, from its run.json (``run``,
+    parsed); None unknown."""
     try:
-        stages = json.loads((run_dir / "run.json").read_text())["config"]["stages"]
+        stages = run["config"]["stages"]
         return float(next(st["width"]["height_cm"] for st in stages if "width" in st))
-    except (OSError, ValueError, KeyError, TypeError, StopIteration):
+    except (ValueError, KeyError, TypeError, StopIteration):
         return None
 
 
@@ -404,7 +413,8 @@ def evaluate_run(run_dir: Path, truth_coco: Path, row_csv: Path | None, out: Pat
     # parsed once: it can hold every frame's masks
     run_dets = json.loads(det_path.read_text()) if det_path.exists() else None
     _check_sizes(run_dets, truth_coco, data)
-    run_h, truth_h = _run_height_cm(run_dir), _truth_height_cm(truth_coco, data)
+    run = _run_record(run_dir)
+    run_h, truth_h = _run_height_cm(run), _truth_height_cm(truth_coco, data)
     truth_row = read_truth_row(row_csv) if row_csv is not None else None
     check_out_folder(out)
     inputs = [Path(truth_coco)] + ([Path(row_csv)] if row_csv is not None else []) + [
@@ -414,7 +424,7 @@ def evaluate_run(run_dir: Path, truth_coco: Path, row_csv: Path | None, out: Pat
     if clash is not None:
         raise PhenoError(out, f"--out would overwrite {clash}, which the evaluation reads: give another folder "
                               "(the default is RUN/evaluation)")
-    source = _run_input_folder(run_dir)
+    source = _run_input_folder(run)
     if source is not None and source.resolve() == out.resolve():
         raise PhenoError(out, "--out is the folder the run read its frames from: its plots.csv would be "
                               "replaced; give another folder (the default is RUN/evaluation)")
@@ -504,7 +514,7 @@ def evaluate_run(run_dir: Path, truth_coco: Path, row_csv: Path | None, out: Pat
         "match_iou": 0.5, "det_score_threshold": 0.5,   # detection_figures and width_errors as called above
         "frames_scored": len(truth), "notes": notes,
         "scored_sha256": _scored_sha256(run_dir),    # a rerun whose outputs differ removes this evaluation
-        "weights": (json.loads(run_json.read_text()).get("weights") if run_json.exists() else None),
+        "weights": run.get("weights"),
     }
     for name in OUTPUTS:   # figures of an earlier evaluation in this folder must not pass for this one's
         (out / name).unlink(missing_ok=True)

@@ -21,6 +21,7 @@ from tqdm import tqdm
 
 from . import disparity_io
 from .atomic import Throttled, atomic_write_bytes, check_out_folder, without_temp_names
+from .batch import abs_source
 from .calibration import FORM_NONE, StereoCalibration, load_calibration, no_calibration, unused_calibrations
 from .detections import (IMAGE_SIZES, Detection, boxes_found_on, read_detections, read_frame_detections, write_coco,
                          write_frame_detections)
@@ -86,8 +87,8 @@ class RunResult:
 
 
 def _abs(path) -> str:
-    """A path as failures.csv gives it: absolute ('' for none)."""
-    return str(Path(path).absolute()) if path else ""
+    """A path as failures.csv gives it: absolute, as a batch's records do ('' for none)."""
+    return abs_source(path) if path else ""
 
 
 def image_size(calib: StereoCalibration, frames: list[Frame]) -> tuple[int, int]:
@@ -731,10 +732,7 @@ class Run:
                 png.unlink(missing_ok=True)
         if self.pipeline.params("detect") is None and self.pipeline.params("segment") is None:
             (self.out / "detections.json").unlink(missing_ok=True)
-        fail = pd.DataFrame(self.result.failures + [
-            {"frame": s.name, "stage": "input", "file": _abs(s.path), "problem": s.reason} for s in self.disc.skipped
-        ] + [{"frame": "", "stage": "extract", "file": _abs(f), "problem": p} for f, p in self.opts.source_problems],
-            columns=FAILURE_COLUMNS)
+        fail = pd.DataFrame(self.result.failures + self._input_rows(), columns=FAILURE_COLUMNS)
         fail, new = mark_first_seen(fail, previous, started)
         self.result.new_problems, self.result.accept_known = int(new.sum()), self.opts.accept_known
         atomic_write_csv(fail, self.out / "failures.csv")
@@ -830,18 +828,23 @@ class Run:
             foreseen = False
         return DryRun(lines, EXIT_FAILED_FRAMES if foreseen else 0)
 
+    def _input_rows(self) -> list[dict]:
+        """failures.csv's rows for what is lost before any frame runs: skipped inputs, and the
+        damage of the source the frames came from."""
+        return ([{"frame": s.name, "stage": "input", "file": _abs(s.path), "problem": s.reason}
+                 for s in self.disc.skipped] +
+                [{"frame": "", "stage": "extract", "file": _abs(f), "problem": p} for f, p in self.opts.source_problems])
+
     def _foreseen_new(self, failing: list[tuple[str, str, str]]) -> bool:
         """Whether a dry run foresees a failure that OUT/failures.csv does not hold yet: a skipped
         input or the source's damage as the run would record it, or a failing frame (frame and file
         as the run would record them, the problem as it would begin)."""
         previous = read_previous(self.out / "failures.csv")
-        rows = pd.DataFrame([{"frame": s.name, "stage": "input", "file": _abs(s.path), "problem": s.reason}
-                             for s in self.disc.skipped] +
-                            [{"frame": "", "stage": "extract", "file": _abs(f), "problem": p}
-                             for f, p in self.opts.source_problems], columns=FAILURE_COLUMNS)
-        _, new = mark_first_seen(rows, previous, "")
-        return bool(new.any()) or not all(listed(previous, begins, exact=False, frame=name, file=file)
-                                          for name, file, begins in failing)
+        for row in self._input_rows():
+            problem = row.pop("problem")
+            if not listed(previous, problem, **row):
+                return True
+        return not all(listed(previous, begins, exact=False, frame=name, file=file) for name, file, begins in failing)
 
 
 @dataclass

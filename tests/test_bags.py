@@ -206,10 +206,15 @@ def _ros1_bag(tmp_path: Path, n=6, storage="ros1") -> tuple[Path, list[StereoFra
     return write_stereo_bag(tmp_path / "d.bag", fr, storage=storage, cameras=cameras()), fr
 
 
+def cut_copy(bag: Path, to: Path) -> Path:
+    """``to``: the first 60 % of ``bag``'s bytes, as a recording cut short (a card pulled, power lost)."""
+    to.write_bytes(bag.read_bytes()[: int(bag.stat().st_size * 0.6)])
+    return to
+
+
 def test_truncated_ros1_bag_keeps_the_frames_before_the_cut(tmp_path):
     p, fr = _ros1_bag(tmp_path)
-    cut = tmp_path / "cut.bag"
-    cut.write_bytes(p.read_bytes()[: int(p.stat().st_size * 0.6)])
+    cut = cut_copy(p, tmp_path / "cut.bag")
     res = extract(cut, tmp_path / "out", ExtractOptions())
     assert 1 <= res.frames < len(fr)
     assert res.damage and "cut short" in res.damage
@@ -476,8 +481,7 @@ def test_damage_in_a_batch_is_recorded_and_a_clean_rerun_clears_it(tmp_path):
     drives = tmp_path / "drives"
     drives.mkdir()
     p, fr = _ros1_bag(tmp_path)
-    cut = drives / "cut.bag"
-    cut.write_bytes(p.read_bytes()[: int(p.stat().st_size * 0.6)])
+    cut = cut_copy(p, drives / "cut.bag")
     write_stereo_bag(drives / "good.bag", frames(2), storage="ros1", cameras=cameras())
     r = CliRunner().invoke(app, ["disparity", str(drives), "--out", str(tmp_path / "out"), "-q"])
     assert r.exit_code == 1
@@ -493,8 +497,7 @@ def test_damage_in_a_batch_is_recorded_and_a_clean_rerun_clears_it(tmp_path):
 
 def test_one_damaged_bag_is_recorded_in_its_failures_and_run_json(tmp_path):
     p, fr = _ros1_bag(tmp_path)
-    cut = tmp_path / "cut.bag"
-    cut.write_bytes(p.read_bytes()[: int(p.stat().st_size * 0.6)])
+    cut = cut_copy(p, tmp_path / "cut.bag")
     out = tmp_path / "out"
     r = CliRunner().invoke(app, ["disparity", str(cut), "--out", str(out), "-q"])
     assert r.exit_code == 1, r.output
@@ -1092,7 +1095,7 @@ def test_a_dry_run_on_bags_exits_as_the_run_would_for_what_opening_them_tells(tm
     drives.mkdir()
     write_stereo_bag(drives / "good.bag", frames(2), storage="ros1", cameras=cameras())
     full = write_stereo_bag(tmp_path / "full.bag", frames(6, seed=1), storage="ros1", cameras=cameras())
-    (drives / "cut.bag").write_bytes(full.read_bytes()[: int(full.stat().st_size * 0.6)])
+    cut_copy(full, drives / "cut.bag")
     bare = write_stereo_bag(tmp_path / "bare.bag", frames(2), storage="ros1")       # no CameraInfo
 
     def both(*args):

@@ -304,12 +304,10 @@ def test_stems_accepts_an_image_that_stays_broken(tmp_path):
 
 def test_a_cut_bag_is_reported_once_alone_and_in_a_folder_of_bags(tmp_path):
     from phenocli.bags.writer import write_stereo_bag
-    from test_bags import _ros1_bag, cameras, frames
-    drives = tmp_path / "drives"
-    drives.mkdir()
-    p, _ = _ros1_bag(tmp_path)
-    cut = drives / "cut.bag"
-    cut.write_bytes(p.read_bytes()[: int(p.stat().st_size * 0.6)])
+    from test_bags import _ros1_bag, cameras, cut_copy, frames
+    (tmp_path / "drives").mkdir()
+    cut = cut_copy(_ros1_bag(tmp_path)[0], tmp_path / "drives" / "cut.bag")
+    drives = cut.parent
     one = ("disparity", cut, "--out", tmp_path / "one", "-q", "--accept-known")
     assert invoke(*one).exit_code == 1
     r = invoke(*one)
@@ -328,12 +326,13 @@ def test_a_cut_bag_is_reported_once_alone_and_in_a_folder_of_bags(tmp_path):
 
 
 def test_stems_on_a_folder_of_bags_reports_a_cut_bag_once(tmp_path):
+    from test_bags import cut_copy
     from test_stems_bags import realsense_bag
     bags = tmp_path / "bags"
     bags.mkdir()
     realsense_bag(bags / "good.bag", n=2)
     whole = realsense_bag(tmp_path / "rs.bag", n=6)
-    (bags / "cut.bag").write_bytes(whole.read_bytes()[: int(whole.stat().st_size * 0.6)])
+    cut_copy(whole, bags / "cut.bag")
     args = ("stems", bags, "--out", tmp_path / "out", "--method", "dem", "-q")
     assert invoke(*args, "--accept-known").exit_code == 1
     fail = pd.read_csv(tmp_path / "out" / "failures.csv", dtype=str)

@@ -545,9 +545,9 @@ def _coco_records(path: Path, data: dict, root: Path, label: str | None, notes: 
             det_id = k
         det = Detection(det_id, x, y, x + w, y + h, 1.0, polys, rle)
         shapes[ann["image_id"]].append((det, det.has_mask))
-    if crowd and tally is not None:
-        tally.crowd += crowd
     if crowd:
+        if tally is not None:
+            tally.crowd += crowd
         notes.append(f"{path}: {crowd} crowd annotation(s) skipped (CVAT's COCO export marks every mask "
                      "as crowd: --crowd reads them as objects)")
     if empty:
